@@ -1,0 +1,1 @@
+"""nerfstudio method specifications of poro_nerfstudio, installed as ``poro_nerfstudio.method_configs``."""

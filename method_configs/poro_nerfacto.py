@@ -1,0 +1,55 @@
+"""The ``poro-nerfacto`` method: registered with nerfstudio through the ``nerfstudio.method_configs`` entry point.
+
+Defaults suit a CPU: a single-process datamanager, no mixed precision, TensorBoard logging instead of the web viewer,
+and the bundled 100x100 mic scene when no ``--data`` is given. ``--machine.device-type`` stays ``cuda`` so that a GPU
+is used where there is one; :class:`poro_nerfstudio.trainer.PoroTrainer` falls back to the CPU where there is none.
+"""
+
+from __future__ import annotations
+
+from nerfstudio.configs.base_config import ViewerConfig
+from nerfstudio.engine.optimizers import AdamOptimizerConfig
+from nerfstudio.engine.schedulers import ExponentialDecaySchedulerConfig
+from nerfstudio.pipelines.base_pipeline import VanillaPipelineConfig
+from nerfstudio.plugins.types import MethodSpecification
+
+from poro_nerfstudio.data import PoroBlenderDataParserConfig
+from poro_nerfstudio.datamanager import PoroDataManagerConfig
+from poro_nerfstudio.model import PoroNerfactoModelConfig
+from poro_nerfstudio.trainer import PoroTrainerConfig
+
+MAX_ITERATIONS = 2000  # the bundled scene reaches >20 dB test PSNR well before this on 2 CPU cores
+
+poro_nerfacto = MethodSpecification(
+    config=PoroTrainerConfig(
+        method_name="poro-nerfacto",
+        steps_per_eval_batch=500,
+        steps_per_eval_image=500,
+        steps_per_eval_all_images=1_000_000,  # whole-split evaluation is ns-eval's job, not training's
+        steps_per_save=500,
+        max_num_iterations=MAX_ITERATIONS,
+        mixed_precision=False,
+        save_only_latest_checkpoint=True,
+        pipeline=VanillaPipelineConfig(
+            datamanager=PoroDataManagerConfig(
+                dataparser=PoroBlenderDataParserConfig(),
+                train_num_rays_per_batch=4096,
+                eval_num_rays_per_batch=4096,
+            ),
+            model=PoroNerfactoModelConfig(),
+        ),
+        optimizers={
+            "fields": {
+                "optimizer": AdamOptimizerConfig(lr=1e-2, eps=1e-15),
+                "scheduler": ExponentialDecaySchedulerConfig(lr_final=1e-3, max_steps=MAX_ITERATIONS * 5),
+            },
+            "camera_opt": {
+                "optimizer": AdamOptimizerConfig(lr=1e-3, eps=1e-15),
+                "scheduler": ExponentialDecaySchedulerConfig(lr_final=1e-4, max_steps=5000),
+            },
+        },
+        viewer=ViewerConfig(num_rays_per_chunk=1 << 13, quit_on_train_completion=True),
+        vis="tensorboard",
+    ),
+    description="nerfacto with an optical-porosity field, an occupancy grid and no proposal networks; fast on CPU.",
+)

@@ -1,0 +1,156 @@
+"""The porosity field: a hash grid and two small MLPs mapping a point to a logit ``a`` and a view-dependent colour.
+
+.. math::
+
+    h = \\mathrm{MLP}_\\rho(\\mathrm{enc}(x)), \\qquad a(x) = h_0 + b, \\qquad \\rho(x) = \\sigma(a(x)) \\in [0, 1]
+
+    u(x, d) = \\mathrm{MLP}_c([h_{1:}, \\mathrm{SH}(d), e_{\\text{image}}]), \\qquad c = \\sigma(u)
+
+``a`` is the porosity logit of ``DESIGN.md`` §1 (``rho`` is the fraction of a reference step ``delta0`` that is
+occupied); it is not a density. ``u`` is the colour head's pre-sigmoid output, which the MLE loss compares in logit
+space. The two heads are separate methods so that the model can run the colour head only on the samples that
+survive empty-space skipping and early termination.
+
+Where it breaks:
+- positions are normalised to ``[0, 1]^3`` by the scene box (bounded scenes) or by nerfstudio's ``SceneContraction``
+  (unbounded scenes, contracted into ``[-2, 2]^3`` and then mapped to ``[0, 1]^3``). Points outside the box are
+  clamped onto it, so the field is constant outside; the marcher never samples there for bounded scenes.
+- The field runs in float32. Logits are unbounded: the renderer, not the field, keeps them finite downstream.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+import torch
+from jaxtyping import Float, Int
+from torch import Tensor, nn
+
+from poro_nerfstudio.encoding import HashGridEncoding
+from poro_nerfstudio.spherical_harmonics import spherical_harmonics
+
+
+def make_mlp(in_dim: int, hidden_dim: int, num_hidden_layers: int, out_dim: int) -> nn.Sequential:
+    """A ReLU MLP with ``num_hidden_layers`` hidden layers of width ``hidden_dim`` and a linear output layer."""
+    layers: list[nn.Module] = []
+    dim = in_dim
+    for _ in range(num_hidden_layers):
+        layers += [nn.Linear(dim, hidden_dim), nn.ReLU(inplace=True)]
+        dim = hidden_dim
+    layers.append(nn.Linear(dim, out_dim))
+    return nn.Sequential(*layers)
+
+
+def initial_logit(ray_length: float, delta0: float, accumulation: float = 0.5) -> float:
+    """The logit that makes a ray of ``ray_length`` reach ``accumulation`` when every sample has it.
+
+    .. math:: \\tau = -\\log(1 - \\text{acc}) \\, \\delta_0 / L, \\qquad a = \\log(\\operatorname{expm1}(\\tau))
+
+    Example: a 5.2-unit ray (the Blender box diagonal) at ``delta0 = 0.01`` has 520 steps; for 50% accumulation each
+    step has ``tau = ln 2 / 520 = 1.33e-3`` and ``a = log(expm1(1.33e-3)) = -6.62``.
+    """
+    if not 0.0 < accumulation < 1.0:
+        raise ValueError(f"accumulation must be in (0, 1), got {accumulation}")
+    tau = -math.log1p(-accumulation) * delta0 / ray_length
+    return math.log(math.expm1(tau))
+
+
+class PoroField(nn.Module):
+    """Hash-grid porosity field: logits ``a`` (rho = sigmoid(a)) and colour logits ``u``.
+
+    Args:
+        aabb: scene box ``[[x0, y0, z0], [x1, y1, z1]]``; positions are normalised by it.
+        num_levels, features_per_level, log2_hashmap_size, min_res, max_res: the hash grid
+            (see :class:`poro_nerfstudio.encoding.HashGridEncoding`).
+        hidden_dim: width of the rho MLP's hidden layer.
+        geo_feat_dim: features passed from the rho MLP to the colour head.
+        num_layers_color, hidden_dim_color: the colour MLP's hidden layers and width.
+        sh_degree: spherical-harmonics bands for the view direction (4 bands = 16 numbers).
+        spatial_distortion: e.g. ``SceneContraction(order=inf)`` for unbounded scenes; ``None`` for bounded ones.
+        num_images, appearance_embedding_dim: per-image appearance codes (0 disables them).
+        logit_bias: added to the rho head, so that a fresh field is mostly transparent (see :func:`initial_logit`).
+    """
+
+    def __init__(
+        self,
+        aabb: Float[Tensor, "2 3"],
+        num_levels: int = 16,
+        features_per_level: int = 2,
+        log2_hashmap_size: int = 19,
+        min_res: int = 16,
+        max_res: int = 2048,
+        hidden_dim: int = 64,
+        geo_feat_dim: int = 15,
+        num_layers_color: int = 2,
+        hidden_dim_color: int = 64,
+        sh_degree: int = 4,
+        spatial_distortion: Optional[nn.Module] = None,
+        num_images: int = 0,
+        appearance_embedding_dim: int = 0,
+        logit_bias: float = 0.0,
+    ) -> None:
+        super().__init__()
+        self.register_buffer("aabb", aabb.detach().clone().float())
+        self.spatial_distortion = spatial_distortion
+        self.geo_feat_dim = geo_feat_dim
+        self.sh_degree = sh_degree
+        self.logit_bias = logit_bias
+        self.encoding = HashGridEncoding(
+            num_levels=num_levels,
+            features_per_level=features_per_level,
+            log2_hashmap_size=log2_hashmap_size,
+            min_res=min_res,
+            max_res=max_res,
+        )
+        self.mlp_base = make_mlp(self.encoding.get_out_dim(), hidden_dim, 1, 1 + geo_feat_dim)
+        self.appearance_embedding_dim = appearance_embedding_dim if num_images > 0 else 0
+        self.embedding_appearance = (
+            nn.Embedding(num_images, self.appearance_embedding_dim) if self.appearance_embedding_dim > 0 else None
+        )
+        self.mlp_head = make_mlp(
+            geo_feat_dim + sh_degree**2 + self.appearance_embedding_dim, hidden_dim_color, num_layers_color, 3
+        )
+
+    def normalize_positions(self, positions: Float[Tensor, "*bs 3"]) -> Float[Tensor, "*bs 3"]:
+        """World positions to the encoder's domain ``[0, 1]^3`` (clamped)."""
+        if self.spatial_distortion is not None:
+            x = (self.spatial_distortion(positions) + 2.0) / 4.0  # contraction maps onto [-2, 2]^3
+        else:
+            x = (positions - self.aabb[0]) / (self.aabb[1] - self.aabb[0])
+        return x.clamp(0.0, 1.0)
+
+    def logits_and_features(
+        self, positions: Float[Tensor, "*bs 3"]
+    ) -> tuple[Float[Tensor, "*bs"], Float[Tensor, "*bs geo_feat_dim"]]:
+        """The porosity logit ``a`` and the geometry features for the colour head."""
+        h = self.mlp_base(self.encoding(self.normalize_positions(positions)))
+        return h[..., 0] + self.logit_bias, h[..., 1:]
+
+    def logits(self, positions: Float[Tensor, "*bs 3"]) -> Float[Tensor, "*bs"]:
+        """The porosity logit ``a`` alone."""
+        return self.logits_and_features(positions)[0]
+
+    def rho(self, positions: Float[Tensor, "*bs 3"]) -> Float[Tensor, "*bs"]:
+        """``rho = sigmoid(a)``: the occupied fraction of a reference step, in [0, 1]. The occupancy grid reads it."""
+        return torch.sigmoid(self.logits(positions))
+
+    def colour_logits(
+        self,
+        geo_features: Float[Tensor, "n geo_feat_dim"],
+        directions: Float[Tensor, "n 3"],
+        camera_indices: Optional[Int[Tensor, "n"]] = None,
+    ) -> Float[Tensor, "n 3"]:
+        """The colour head's pre-sigmoid output ``u``; the colour is ``sigmoid(u)``.
+
+        ``directions`` must be unit vectors (nerfstudio's ray bundles are). Without camera indices (novel views) the
+        appearance code is the mean of the learnt codes, so that renders do not favour one training image.
+        """
+        parts = [geo_features, spherical_harmonics(directions, self.sh_degree)]
+        if self.embedding_appearance is not None:
+            if camera_indices is None or not self.training:
+                code = self.embedding_appearance.weight.mean(dim=0)
+                parts.append(code.expand(geo_features.shape[0], -1))
+            else:
+                parts.append(self.embedding_appearance(camera_indices))
+        return self.mlp_head(torch.cat(parts, dim=-1))

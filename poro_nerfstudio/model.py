@@ -1,0 +1,383 @@
+"""poro-nerfacto: nerfacto with the porosity model of ``DESIGN.md`` and no proposal networks.
+
+One training step, for a batch of rays:
+
+1. intersect the rays with the scene box (bounded scenes) or the outer cascade of the occupancy grid (unbounded);
+2. march each ray on the ``delta0`` lattice, jittered in training, keeping only samples whose midpoints fall in
+   occupied cells of the occupancy grid (:mod:`poro_nerfstudio.occupancy`);
+3. early termination: a no-grad pass of the rho head finds where each ray's transmittance falls below
+   ``early_stop_eps``; the samples after that are dropped before anything is differentiated;
+4. the rho head (with grad) gives the logits ``a`` of the survivors, and the colour head runs on the survivors only;
+5. the porosity renderer (:mod:`poro_nerfstudio.rendering`) composites them in log space;
+6. the loss is MSE on the composite or the MLE loss over termination events (:mod:`poro_nerfstudio.losses`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, List, Literal, Optional, Tuple, Type
+
+import torch
+from jaxtyping import Float
+from torch import Tensor
+from torch.nn import Parameter
+
+from nerfstudio.cameras.camera_optimizers import CameraOptimizerConfig
+from nerfstudio.cameras.rays import RayBundle
+from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttributes, TrainingCallbackLocation
+from nerfstudio.field_components.spatial_distortions import SceneContraction
+from nerfstudio.models.base_model import Model, ModelConfig
+from nerfstudio.utils import colormaps
+
+from poro_nerfstudio import losses, rendering
+from poro_nerfstudio.data import SCENE_BOUNDED_KEY
+from poro_nerfstudio.field import PoroField, initial_logit
+from poro_nerfstudio.occupancy import OccupancyGrid, march_rays, ray_aabb_intersect
+
+BACKGROUNDS = ("white", "black", "random")
+USEFUL_WEIGHT = 1e-4  # a sample "counts" when its weight is above this: the same as nerfacc's early-stop transmittance
+
+
+@dataclass
+class PoroNerfactoModelConfig(ModelConfig):
+    """poro-nerfacto: a hash-grid porosity field, an occupancy grid and a log-space porosity renderer."""
+
+    _target: Type = field(default_factory=lambda: PoroNerfactoModel)
+    enable_collider: bool = False
+    """The model intersects rays with its own bounds (the scene box or the grid's outer cascade); keep this off."""
+    eval_num_rays_per_chunk: int = 1 << 13
+    """Rays per chunk when rendering a whole image (ns-eval, ns-render). Bounds memory, not quality."""
+    delta0: Optional[float] = None
+    """Reference step length: rho is the occupied fraction of one such step, and rays are marched on its lattice.
+    None: the scene box diagonal / 512 (0.0101 for the Blender box). Must be > 0. Smaller is sharper and slower."""
+    near_plane: float = 0.05
+    """No sample closer to the camera than this (world units)."""
+    far_plane: float = 1000.0
+    """No sample farther than this (world units); unbounded scenes are also limited by the grid's outer cascade."""
+    background_color: Literal["white", "black", "random"] = "white"
+    """Colour a ray shows when it escapes, with nerfstudio's semantics ("random": a random colour per ray in
+    training, black in evaluation). Blender data composites its RGBA images on white, so "white" matches it."""
+    bounded: Optional[bool] = None
+    """Bounded scene (no contraction, one grid level, uniform steps). None: follow the data, i.e. bounded when every
+    training camera lies outside the scene box (object-centric captures such as Blender's)."""
+    use_appearance_embedding: Optional[bool] = None
+    """Per-image appearance codes. None: on for unbounded (real) captures, off for bounded synthetic ones."""
+    appearance_embedding_dim: int = 32
+    """Size of the per-image appearance code, when it is on."""
+    camera_optimizer_mode: Literal["auto", "off", "SO3xR3", "SE3"] = "auto"
+    """Camera pose refinement. auto: SO3xR3 for unbounded (real) captures, off for bounded synthetic ones."""
+    cone_angle: Optional[float] = None
+    """Step growth with distance, ``delta = max(delta0, cone_angle * t)``. None: 0 for bounded scenes (uniform
+    steps), 1/256 for unbounded ones (as instant-ngp). The compositing is step-aware, so results stay consistent."""
+    # -- hash grid and MLPs
+    num_levels: int = 16
+    """Hash-grid levels."""
+    features_per_level: int = 2
+    """Features per hash-grid level."""
+    log2_hashmap_size: int = 19
+    """log2 of the hash table size per level."""
+    min_res: int = 16
+    """Coarsest grid resolution."""
+    max_res: int = 1024
+    """Finest grid resolution. Bounded 200-400 px scenes need no more than about 2x the image size."""
+    hidden_dim: int = 64
+    """Width of the rho MLP's hidden layer."""
+    geo_feat_dim: int = 15
+    """Features passed from the rho MLP to the colour head."""
+    num_layers_color: int = 2
+    """Hidden layers of the colour MLP."""
+    hidden_dim_color: int = 64
+    """Width of the colour MLP."""
+    sh_degree: int = 4
+    """Spherical-harmonics bands for the view direction (4 bands: 16 numbers)."""
+    init_accumulation: float = 0.5
+    """Accumulation of a ray crossing the whole box at initialisation; sets the rho head's bias. In (0, 1)."""
+    # -- skipping
+    grid_resolution: int = 128
+    """Occupancy grid cells per side and level."""
+    grid_levels: Optional[int] = None
+    """Cascaded occupancy-grid levels. None: 1 for bounded scenes, 4 for unbounded ones."""
+    occ_thre: float = 0.01
+    """A cell is empty when its running max of rho at delta0 is below this (clamped to the mean, as nerfacc)."""
+    occ_ema_decay: float = 0.95
+    """Decay of each cell's running max per grid update."""
+    occ_warmup_steps: int = 256
+    """Steps during which every cell is re-evaluated at each update."""
+    occ_update_every: int = 16
+    """Update the occupancy grid every this many steps."""
+    early_stop_eps: float = 1e-4
+    """Drop the samples after a ray's transmittance falls below this (nerfacc's early-stop value). 0 disables it."""
+    # -- loss
+    loss: Literal["mse", "mle"] = "mse"
+    """Photometric loss: "mse" on the composited colour, or "mle", the maximum-likelihood loss over where each ray
+    terminates (DESIGN.md §4)."""
+    mle_temp: float = 1.0
+    """MLE temperature (> 0): 1 is the exact mixture likelihood, towards 0 the proposal's hard minimum."""
+    mle_s: float = 1.0
+    """MLE colour scale s (> 0) in logit units: the colour term is ||z - u||^2 / (2 s^2)."""
+    mle_eps: float = 1e-3
+    """MLE clamp (0 < eps < 0.5) that keeps logit(C_gt) finite on pure white or black pixels."""
+
+    def __post_init__(self) -> None:
+        if self.delta0 is not None and not self.delta0 > 0:
+            raise ValueError(
+                f"--pipeline.model.delta0 must be a positive step length in world units, got {self.delta0}. "
+                "Pass e.g. 0.01, or leave it unset to use the scene box diagonal / 512."
+            )
+        if isinstance(self.background_color, str) and self.background_color not in BACKGROUNDS:
+            raise ValueError(
+                f"--pipeline.model.background-color must be one of {BACKGROUNDS}, got {self.background_color!r}."
+            )
+        if self.loss not in ("mse", "mle"):
+            raise ValueError(f"--pipeline.model.loss must be 'mse' or 'mle', got {self.loss!r}.")
+        if not self.mle_temp > 0:
+            raise ValueError(f"--pipeline.model.mle-temp must be > 0, got {self.mle_temp}; 1 is the exact likelihood.")
+        if not self.mle_s > 0:
+            raise ValueError(f"--pipeline.model.mle-s must be > 0, got {self.mle_s}.")
+        if not 0 < self.mle_eps < 0.5:
+            raise ValueError(f"--pipeline.model.mle-eps must be in (0, 0.5), got {self.mle_eps}; try 1e-3.")
+        if not 0 < self.init_accumulation < 1:
+            raise ValueError(f"--pipeline.model.init-accumulation must be in (0, 1), got {self.init_accumulation}.")
+        if not 0 <= self.early_stop_eps < 1:
+            raise ValueError(f"--pipeline.model.early-stop-eps must be in [0, 1), got {self.early_stop_eps}.")
+        if self.occ_update_every < 1 or self.grid_resolution < 1:
+            raise ValueError("--pipeline.model.occ-update-every and --pipeline.model.grid-resolution must be >= 1.")
+
+
+def lpips_weights_available() -> bool:
+    """Whether torchvision's AlexNet weights, which torchmetrics' LPIPS needs, are already on this machine."""
+    checkpoints = Path(torch.hub.get_dir()) / "checkpoints"
+    return any(checkpoints.glob("alexnet-owt-*.pth"))
+
+
+class PoroNerfactoModel(Model):
+    """The poro-nerfacto model. See the module docstring for one step."""
+
+    config: PoroNerfactoModelConfig
+
+    def populate_modules(self) -> None:
+        super().populate_modules()
+        cfg = self.config
+        aabb = self.scene_box.aabb.float()
+        metadata = self.kwargs.get("metadata") or {}
+        self.bounded = bool(metadata.get(SCENE_BOUNDED_KEY, False)) if cfg.bounded is None else cfg.bounded
+        diagonal = float((aabb[1] - aabb[0]).norm())
+        self.delta0 = cfg.delta0 if cfg.delta0 is not None else diagonal / 512
+        self.cone_angle = cfg.cone_angle if cfg.cone_angle is not None else (0.0 if self.bounded else 1.0 / 256)
+        use_appearance = cfg.use_appearance_embedding if cfg.use_appearance_embedding is not None else not self.bounded
+        camera_mode = cfg.camera_optimizer_mode
+        if camera_mode == "auto":
+            camera_mode = "off" if self.bounded else "SO3xR3"
+        self.camera_optimizer = CameraOptimizerConfig(mode=camera_mode).setup(
+            num_cameras=self.num_train_data, device="cpu"
+        )
+        self.field = PoroField(
+            aabb=aabb,
+            num_levels=cfg.num_levels,
+            features_per_level=cfg.features_per_level,
+            log2_hashmap_size=cfg.log2_hashmap_size,
+            min_res=cfg.min_res,
+            max_res=cfg.max_res,
+            hidden_dim=cfg.hidden_dim,
+            geo_feat_dim=cfg.geo_feat_dim,
+            num_layers_color=cfg.num_layers_color,
+            hidden_dim_color=cfg.hidden_dim_color,
+            sh_degree=cfg.sh_degree,
+            spatial_distortion=None if self.bounded else SceneContraction(order=float("inf")),
+            num_images=self.num_train_data if use_appearance else 0,
+            appearance_embedding_dim=cfg.appearance_embedding_dim,
+            logit_bias=initial_logit(diagonal, self.delta0, cfg.init_accumulation),
+        )
+        levels = cfg.grid_levels if cfg.grid_levels is not None else (1 if self.bounded else 4)
+        self.occupancy_grid = OccupancyGrid(aabb=aabb.flatten(), resolution=cfg.grid_resolution, levels=levels)
+        # The marcher's outer bound: the scene box, or the grid's outermost cascade (2^(levels-1) times the box).
+        centre, half = (aabb[0] + aabb[1]) / 2, (aabb[1] - aabb[0]) / 2 * 2 ** (levels - 1)
+        self.register_buffer("march_aabb", torch.cat([centre - half, centre + half]), persistent=False)
+
+        from torchmetrics.functional import structural_similarity_index_measure
+        from torchmetrics.image import PeakSignalNoiseRatio
+
+        self.psnr = PeakSignalNoiseRatio(data_range=1.0)
+        self.ssim = structural_similarity_index_measure
+        # LPIPS only where its weights are already here: never download, never crash, never checkpoint it
+        # (it lives in a plain dict, outside the module tree, so it is not in the state dict).
+        self._lpips: dict = {}
+        if lpips_weights_available():
+            from torchmetrics.image.lpip import LearnedPerceptualImagePatchSimilarity
+
+            self._lpips["net"] = LearnedPerceptualImagePatchSimilarity(normalize=True)
+
+    # -- nerfstudio hooks -------------------------------------------------------------------------------------------
+    def get_param_groups(self) -> Dict[str, List[Parameter]]:
+        param_groups = {"fields": list(self.field.parameters())}
+        self.camera_optimizer.get_param_groups(param_groups=param_groups)
+        return param_groups
+
+    def get_training_callbacks(self, training_callback_attributes: TrainingCallbackAttributes) -> List[TrainingCallback]:
+        def update_occupancy_grid(step: int) -> None:
+            self.occupancy_grid.update_every_n_steps(
+                step=step,
+                rho_fn=self.field.rho,
+                occ_thre=self.config.occ_thre,
+                ema_decay=self.config.occ_ema_decay,
+                warmup_steps=self.config.occ_warmup_steps,
+                n=self.config.occ_update_every,
+            )
+
+        return [
+            TrainingCallback(
+                where_to_run=[TrainingCallbackLocation.BEFORE_TRAIN_ITERATION],
+                update_every_num_iters=1,
+                func=update_occupancy_grid,
+            )
+        ]
+
+    def background(self, num_rays: int, device: torch.device) -> Float[Tensor, "num_rays 3"]:
+        """The background each ray shows when it escapes (nerfstudio's semantics for "random")."""
+        bg = self.config.background_color
+        if bg == "random" and not self.training:
+            bg = "black"
+        return rendering.get_background_color(bg, (num_rays, 3), device).expand(num_rays, 3)
+
+    def get_outputs(self, ray_bundle: RayBundle) -> Dict[str, Tensor | dict]:
+        if self.training:
+            self.camera_optimizer.apply_to_raybundle(ray_bundle)
+        rays_o = ray_bundle.origins.reshape(-1, 3)
+        rays_d = ray_bundle.directions.reshape(-1, 3)
+        num_rays = rays_o.shape[0]
+        device = rays_o.device
+        camera_indices = ray_bundle.camera_indices.reshape(-1) if ray_bundle.camera_indices is not None else None
+
+        with torch.no_grad():
+            t_min, t_max, hit = ray_aabb_intersect(rays_o, rays_d, self.march_aabb)
+            t_min = t_min.clamp(min=self.config.near_plane)
+            t_max = torch.where(hit, t_max.clamp(max=self.config.far_plane), t_min)
+            jitter = torch.rand(num_rays, device=device) if self.training else False
+            t_starts, t_ends, ray_indices = march_rays(
+                rays_o, rays_d, t_min, t_max, self.delta0, grid=self.occupancy_grid, jitter=jitter,
+                cone_angle=self.cone_angle,
+            )
+            num_marched = ray_indices.shape[0]
+            marched_per_ray = torch.bincount(ray_indices, minlength=num_rays).to(rays_o.dtype)[:, None]
+            deltas = t_ends - t_starts
+            t_mids = (t_starts + t_ends) / 2
+            positions = rays_o[ray_indices] + rays_d[ray_indices] * t_mids[:, None]
+            if self.config.early_stop_eps > 0 and num_marched > 0:
+                # Early termination: transmittance is exclusive, so a sample is kept while T before it is high enough.
+                _, transmittance = rendering.weights_from_logits_packed(
+                    self.field.logits(positions), ray_indices, num_rays, deltas=deltas, delta0=self.delta0
+                )
+                keep = transmittance >= self.config.early_stop_eps
+                ray_indices, deltas, t_mids, positions = ray_indices[keep], deltas[keep], t_mids[keep], positions[keep]
+
+        logits, geo_features = self.field.logits_and_features(positions)
+        weights, transmittance = rendering.weights_from_logits_packed(
+            logits, ray_indices, num_rays, deltas=deltas, delta0=self.delta0
+        )
+        colour_logits = self.field.colour_logits(
+            geo_features, rays_d[ray_indices], camera_indices[ray_indices] if camera_indices is not None else None
+        )
+        background = self.background(num_rays, device)
+        rgb = rendering.composite_rgb(
+            weights, torch.sigmoid(colour_logits), background, ray_indices=ray_indices, num_rays=num_rays,
+            training=self.training,
+        )
+        if not self.training:
+            rgb = rgb.clamp(0.0, 1.0)
+        accumulation = rendering.accumulate_along_rays(weights, None, ray_indices=ray_indices, num_rays=num_rays)
+        depth = rendering.expected_depth(weights, t_mids, ray_indices=ray_indices, num_rays=num_rays)
+        ones = torch.ones_like(weights)
+        per_ray = lambda values: rendering.accumulate_along_rays(  # noqa: E731
+            values, None, ray_indices=ray_indices, num_rays=num_rays
+        )
+        outputs: Dict[str, Tensor | dict] = {
+            "rgb": rgb,
+            "accumulation": accumulation,
+            "depth": depth,
+            "marched_samples_per_ray": marched_per_ray,
+            "samples_per_ray": per_ray(ones).detach(),
+            "useful_samples_per_ray": per_ray((weights > USEFUL_WEIGHT).to(weights.dtype)).detach(),
+            # Packed per-sample tensors for the MLE loss; a dict, so whole-image rendering skips it.
+            "samples": {
+                "logits": logits,
+                "colour_logits": colour_logits,
+                "deltas": deltas,
+                "ray_indices": ray_indices,
+                "num_rays": num_rays,
+                "background": background,
+                "num_marched": num_marched,
+            },
+        }
+        return outputs
+
+    def get_metrics_dict(self, outputs, batch) -> Dict[str, Tensor]:
+        gt_rgb = rendering.blend_background(batch["image"].to(self.device), outputs["samples"]["background"])
+        metrics = {
+            "psnr": self.psnr(outputs["rgb"].detach(), gt_rgb),
+            "samples_per_ray_marched": outputs["marched_samples_per_ray"].mean(),
+            "samples_per_ray": outputs["samples_per_ray"].mean(),
+            "useful_sample_fraction": outputs["useful_samples_per_ray"].sum()
+            / outputs["marched_samples_per_ray"].sum().clamp(min=1),
+            "occupancy_fraction": torch.tensor(self.occupancy_grid.occupancy_fraction()),
+        }
+        self.camera_optimizer.get_metrics_dict(metrics)
+        return metrics
+
+    def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, Tensor]:
+        image = batch["image"].to(self.device)
+        samples = outputs["samples"]
+        pred_rgb, gt_rgb = rendering.blend_background_for_loss_computation(
+            outputs["rgb"], outputs["accumulation"], image, samples["background"], training=self.training
+        )
+        if self.config.loss == "mse":
+            loss_dict = {"rgb_loss": losses.mse_loss(pred_rgb, gt_rgb)}
+        else:
+            per_ray = losses.mle_loss(
+                samples["logits"],
+                samples["colour_logits"],
+                gt_rgb,
+                samples["background"],
+                samples["ray_indices"],
+                samples["num_rays"],
+                deltas=samples["deltas"],
+                delta0=self.delta0,
+                temp=self.config.mle_temp,
+                s=self.config.mle_s,
+                eps=self.config.mle_eps,
+            )
+            loss_dict = {"mle_loss": per_ray.mean()}
+        if self.training:
+            self.camera_optimizer.get_loss_dict(loss_dict)
+        return loss_dict
+
+    def get_image_metrics_and_images(
+        self, outputs: Dict[str, Tensor], batch: Dict[str, Tensor]
+    ) -> Tuple[Dict[str, float], Dict[str, Tensor]]:
+        background = self.background(1, self.device)[0]
+        gt_rgb = rendering.blend_background(batch["image"].to(self.device), background)
+        predicted_rgb = outputs["rgb"]
+        acc = colormaps.apply_colormap(outputs["accumulation"])
+        depth = colormaps.apply_depth_colormap(outputs["depth"], accumulation=outputs["accumulation"])
+        gt = torch.moveaxis(gt_rgb, -1, 0)[None, ...]
+        pred = torch.moveaxis(predicted_rgb, -1, 0)[None, ...]
+        metrics = {
+            "psnr": float(self.psnr(gt, pred).item()),
+            "ssim": float(self.ssim(gt, pred)),
+            "samples_per_ray_marched": float(outputs["marched_samples_per_ray"].mean()),
+            "samples_per_ray": float(outputs["samples_per_ray"].mean()),
+            "useful_sample_fraction": float(
+                outputs["useful_samples_per_ray"].sum() / outputs["marched_samples_per_ray"].sum().clamp(min=1)
+            ),
+            "occupancy_fraction": self.occupancy_grid.occupancy_fraction(),
+        }
+        if "net" in self._lpips:
+            lpips = self._lpips["net"].to(self.device)
+            metrics["lpips"] = float(lpips(gt.clamp(0, 1), pred.clamp(0, 1)))
+        images = {
+            "img": torch.cat([gt_rgb, predicted_rgb], dim=1),
+            "accumulation": acc,
+            "depth": depth,
+        }
+        return metrics, images

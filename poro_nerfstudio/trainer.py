@@ -1,0 +1,142 @@
+"""nerfstudio's Trainer, made safe for CPU runs: atomic checkpoints, numpy-free state, and a non-finite guard.
+
+- **CPU fallback.** ``--machine.device-type cuda`` (nerfstudio's default) on a machine without CUDA trains on the CPU,
+  and says so, instead of failing; mixed precision is turned off there (CPU autocast would run in bfloat16).
+- **Atomic checkpoints.** A checkpoint is written to a temporary file beside the checkpoint folder, flushed to disk,
+  and renamed onto ``step-XXXXXXXXX.ckpt``: a crash mid-write leaves the previous checkpoints intact and no partial
+  file where nerfstudio's ``--load-dir`` looks.
+- **No numpy in checkpoints.** nerfstudio's ``ExponentialDecayScheduler`` stores numpy floats in its state dict;
+  ``torch.load`` in torch >= 2.6 defaults to ``weights_only=True`` and refuses them, which breaks ``ns-eval``,
+  ``ns-render`` and resuming. Every numpy scalar or array is converted to Python or torch before saving.
+- **Non-finite guard.** A NaN or Inf in the loss or in a gradient stops training before the optimiser step, with an
+  error naming the step and the tensor. No checkpoint is written after it, so the last checkpoint holds good state.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Type
+
+import numpy as np
+import torch
+
+from nerfstudio.engine.trainer import TRAIN_INTERATION_OUTPUT, Trainer, TrainerConfig
+from nerfstudio.utils.rich_utils import CONSOLE
+
+
+class NonFiniteError(RuntimeError):
+    """Training produced a NaN or an Inf."""
+
+
+def to_torch_native(obj: Any) -> Any:
+    """Recursively replace numpy scalars and arrays by Python numbers and tensors (``weights_only``-loadable)."""
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return torch.from_numpy(obj.copy())
+    if isinstance(obj, dict):
+        return {k: to_torch_native(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        converted = [to_torch_native(v) for v in obj]
+        return type(obj)(converted) if not hasattr(obj, "_fields") else type(obj)(*converted)
+    return obj
+
+
+def save_atomically(state: dict, path: Path) -> None:
+    """``torch.save`` to ``path`` so that a crash leaves either the old file or the complete new one."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent.parent / f".{path.name}.partial"  # outside the folder that --load-dir lists
+    with open(tmp, "wb") as f:
+        torch.save(state, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def check_finite(step: int, loss_dict: dict, named_parameters) -> None:
+    """Raise :class:`NonFiniteError` naming the step and the first non-finite loss term or gradient."""
+    for name, value in loss_dict.items():
+        if not torch.isfinite(value).all():
+            raise NonFiniteError(
+                f"step {step}: loss term '{name}' is {value.detach().flatten()[0].item()}. Training stopped before the "
+                "optimiser step; the last checkpoint is untouched. Try a smaller learning rate, or report the config."
+            )
+    for name, param in named_parameters:
+        if param.grad is not None and not torch.isfinite(param.grad).all():
+            bad = (~torch.isfinite(param.grad)).sum().item()
+            raise NonFiniteError(
+                f"step {step}: gradient of '{name}' has {bad} non-finite entries. Training stopped before the "
+                "optimiser step; the last checkpoint is untouched. Try a smaller learning rate, or report the config."
+            )
+
+
+@dataclass
+class PoroTrainerConfig(TrainerConfig):
+    """nerfstudio's TrainerConfig, with a Trainer that falls back to the CPU and checkpoints safely."""
+
+    _target: Type = field(default_factory=lambda: PoroTrainer)
+
+
+class PoroTrainer(Trainer):
+    """See the module docstring."""
+
+    def __init__(self, config: TrainerConfig, local_rank: int = 0, world_size: int = 1) -> None:
+        if config.machine.device_type == "cuda" and not torch.cuda.is_available():
+            CONSOLE.print("[yellow]No CUDA device here: training on the CPU, without mixed precision.")
+            config.machine.device_type = "cpu"
+        if config.machine.device_type == "cpu":
+            config.mixed_precision = False
+        super().__init__(config, local_rank=local_rank, world_size=world_size)
+        self._nonfinite = False
+
+    def save_checkpoint(self, step: int) -> None:
+        if self._nonfinite:
+            CONSOLE.print(f"[red]Not writing a checkpoint at step {step}: the state is not finite.")
+            return
+        model = self.pipeline.module if hasattr(self.pipeline, "module") else self.pipeline
+        state = {
+            "step": int(step),
+            "pipeline": model.state_dict(),
+            "optimizers": {k: v.state_dict() for (k, v) in self.optimizers.optimizers.items()},
+            "schedulers": {k: v.state_dict() for (k, v) in self.optimizers.schedulers.items()},
+            "scalers": self.grad_scaler.state_dict(),
+        }
+        ckpt_path = self.checkpoint_dir / f"step-{step:09d}.ckpt"
+        save_atomically(to_torch_native(state), ckpt_path)
+        if self.config.save_only_latest_checkpoint:
+            for f in self.checkpoint_dir.glob("*.ckpt"):
+                if f != ckpt_path:
+                    f.unlink()
+
+    def train_iteration(self, step: int) -> TRAIN_INTERATION_OUTPUT:
+        """nerfstudio's iteration, with :func:`check_finite` between the backward pass and the optimiser step."""
+        needs_zero = [
+            group for group in self.optimizers.parameters.keys() if step % self.gradient_accumulation_steps[group] == 0
+        ]
+        self.optimizers.zero_grad_some(needs_zero)
+        device_type = self.device.split(":")[0]
+        device_type = "cpu" if device_type == "mps" else device_type
+        with torch.autocast(device_type=device_type, enabled=self.mixed_precision):
+            _, loss_dict, metrics_dict = self.pipeline.get_train_loss_dict(step=step)
+            loss = functools.reduce(torch.add, loss_dict.values())
+        self.grad_scaler.scale(loss).backward()  # type: ignore
+        if not self.mixed_precision:  # with a grad scaler, Inf gradients are expected and the step is skipped
+            try:
+                check_finite(step, loss_dict, self.pipeline.model.named_parameters())
+            except NonFiniteError:
+                self._nonfinite = True
+                raise
+        needs_step = [
+            group
+            for group in self.optimizers.parameters.keys()
+            if step % self.gradient_accumulation_steps[group] == self.gradient_accumulation_steps[group] - 1
+        ]
+        self.optimizers.optimizer_scaler_step_some(self.grad_scaler, needs_step)
+        scale = self.grad_scaler.get_scale()
+        self.grad_scaler.update()
+        if scale <= self.grad_scaler.get_scale():
+            self.optimizers.scheduler_step_all(step)
+        return loss, loss_dict, metrics_dict  # type: ignore

@@ -1,0 +1,153 @@
+"""Tier 4, wiring: the entry point loads, and ns-train -> ns-eval -> ns-render run end to end on the bundled scene.
+
+These run the real nerfstudio command-line tools in subprocesses, as a user would, on the bundled 100x100 mic scene.
+Training is a few iterations: this checks the wiring, not the quality (the README's main job checks that).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from importlib.metadata import entry_points
+from pathlib import Path
+
+import pytest
+import torch
+
+BIN = Path(sys.executable).parent
+ITERS = 12  # enough to cross the occupancy grid's first updates and write a checkpoint, cheap on CPU
+RAYS = 1024  # rays per batch: keeps each iteration well under a second here
+
+
+def run(cmd: list[str], cwd: Path, timeout: int = 600) -> subprocess.CompletedProcess:
+    """Run a nerfstudio CLI; fail with its output when it exits non-zero."""
+    env = dict(os.environ, PYTHONWARNINGS="ignore")
+    proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env)
+    assert proc.returncode == 0, f"{' '.join(cmd)} exited {proc.returncode}\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}"
+    return proc
+
+
+def train_cmd(out: Path, iters: int, *extra: str) -> list[str]:
+    return [
+        str(BIN / "ns-train"), "poro-nerfacto",
+        "--output-dir", str(out), "--experiment-name", "mic", "--timestamp", "run",
+        "--max-num-iterations", str(iters), "--steps-per-save", "10",
+        "--pipeline.datamanager.train-num-rays-per-batch", str(RAYS),
+        "--vis", "tensorboard", *extra,
+    ]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> Path:
+    """One short ns-train run on the bundled scene (no --data); returns the run folder."""
+    out = tmp_path_factory.mktemp("e2e")
+    run(train_cmd(out, ITERS), cwd=out)
+    run_dir = out / "mic" / "poro-nerfacto" / "run"
+    assert (run_dir / "config.yml").is_file()
+    return run_dir
+
+
+def test_entry_point_registers_method():
+    names = {ep.name: ep for ep in entry_points(group="nerfstudio.method_configs")}
+    assert "poro-nerfacto" in names
+    spec = names["poro-nerfacto"].load()
+    assert spec.config.method_name == "poro-nerfacto"
+    assert type(spec.config.pipeline.model).__name__ == "PoroNerfactoModelConfig"
+
+
+def test_import_prints_nothing():
+    code = "import poro_nerfstudio, poro_nerfstudio.rendering, poro_nerfstudio.encoding, poro_nerfstudio.losses"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout == "" and proc.stderr == ""
+
+
+def test_train_writes_weights_only_loadable_checkpoint(trained: Path):
+    ckpts = sorted((trained / "nerfstudio_models").glob("step-*.ckpt"))
+    assert [c.name for c in ckpts] == [f"step-{ITERS - 1:09d}.ckpt"]
+    state = torch.load(ckpts[-1], map_location="cpu", weights_only=True)  # torch >= 2.6 default; no numpy inside
+    assert state["step"] == ITERS - 1
+    keys = state["pipeline"].keys()
+    assert any("occupancy_grid" in k for k in keys), "the occupancy grid must be saved with the model"
+    assert not any("lpips" in k for k in keys), "LPIPS must never be stored in a checkpoint"
+    assert not list(trained.parent.glob("*.partial")), "no temporary checkpoint may be left behind"
+
+
+def test_eval_writes_psnr_and_ssim(trained: Path):
+    out = trained / "eval.json"
+    run([str(BIN / "ns-eval"), "--load-config", str(trained / "config.yml"), "--output-path", str(out)], cwd=trained)
+    results = json.loads(out.read_text())["results"]
+    for key in ("psnr", "ssim", "samples_per_ray", "useful_sample_fraction", "occupancy_fraction"):
+        assert key in results, key
+    assert 5.0 < results["psnr"] < 60.0  # a real number of dB, not NaN: 12 iterations of a 100 px scene
+    assert 0.0 <= results["ssim"] <= 1.0
+
+
+def test_render_dataset_writes_images(trained: Path):
+    out = trained / "renders_dataset"
+    run(
+        [str(BIN / "ns-render"), "dataset", "--load-config", str(trained / "config.yml"), "--output-path", str(out),
+         "--split", "test", "--rendered-output-names", "rgb", "depth"],
+        cwd=trained,
+    )  # fmt: skip
+    rgb = sorted(out.glob("test/rgb/*"))
+    assert len(rgb) == 25, "every bundled test view is rendered"
+    assert len(sorted(out.glob("test/depth/*"))) == 25
+
+
+@pytest.mark.skipif(shutil.which("ffmpeg") is None, reason="ns-render's camera-path modes need ffmpeg (see README)")
+def test_render_interpolate_writes_images(trained: Path):
+    out = trained / "renders_interp"
+    run(
+        [str(BIN / "ns-render"), "interpolate", "--load-config", str(trained / "config.yml"), "--output-path",
+         str(out), "--output-format", "images", "--interpolation-steps", "2", "--pose-source", "eval"],
+        cwd=trained,
+    )  # fmt: skip
+    frames = sorted(out.glob("*.jpg")) + sorted(out.glob("*.png"))
+    assert len(frames) >= 2
+
+
+def test_resume_continues_from_checkpoint(trained: Path, tmp_path: Path):
+    ckpt_dir = trained / "nerfstudio_models"
+    out = tmp_path / "resumed"
+    proc = run(train_cmd(out, 4, "--load-dir", str(ckpt_dir)), cwd=tmp_path)
+    assert f"Done loading Nerfstudio checkpoint from {ckpt_dir / f'step-{ITERS - 1:09d}.ckpt'}" in " ".join(
+        proc.stdout.split()
+    )
+    resumed = sorted((out / "mic" / "poro-nerfacto" / "run" / "nerfstudio_models").glob("step-*.ckpt"))
+    assert [c.name for c in resumed] == [f"step-{ITERS + 3:09d}.ckpt"], "training continued after the loaded step"
+
+
+def test_missing_data_folder_is_a_clear_error(tmp_path: Path):
+    missing = tmp_path / "no_such_scene"
+    cmd = train_cmd(tmp_path, 1, "--data", str(missing))
+    proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0
+    text = proc.stdout + proc.stderr
+    assert f"--data {missing} is not a folder" in " ".join(text.split())
+
+
+@pytest.mark.parametrize(
+    ("flag", "value", "message"),
+    [
+        ("--pipeline.model.delta0", "0", "delta0 must be a positive step length"),
+        ("--pipeline.model.delta0", "-0.01", "delta0 must be a positive step length"),
+        ("--pipeline.model.mle-temp", "0", "mle-temp must be > 0"),
+    ],
+)
+def test_bad_config_values_are_clear_errors(tmp_path: Path, flag: str, value: str, message: str):
+    proc = subprocess.run(
+        train_cmd(tmp_path, 1, flag, value), cwd=tmp_path, capture_output=True, text=True, timeout=300
+    )
+    assert proc.returncode != 0
+    assert message in " ".join((proc.stdout + proc.stderr).split())
+
+
+def test_unknown_background_is_a_clear_error():
+    from poro_nerfstudio.model import PoroNerfactoModelConfig
+
+    with pytest.raises(ValueError, match="background-color must be one of"):
+        PoroNerfactoModelConfig(background_color="purple")  # type: ignore[arg-type]
