@@ -37,8 +37,10 @@ Where it breaks:
   float16 range (64 samples at ``a = 1e4`` give 6.4e5 > 65504).
 - ``temp`` far below the spread of the event costs makes the loss the hard minimum, whose gradient reaches one
   event only; the gradient stays finite for any ``temp > 0``.
-- The packed path does not check that ``ray_indices`` lie in ``[0, num_rays)`` or are sorted (that would force
-  a device sync); the exclusive scan in ``rendering.exclusive_cumsum_packed`` relies on the sort.
+- Packed ``ray_indices`` must be sorted and lie in ``[0, num_rays)``: ``rendering.exclusive_cumsum_packed``
+  checks both (one device sync) and raises ``ValueError``.
+- ``tau`` comes from ``rendering.tau_from_logits`` (torch's ``softplus``, linear above ``a = 20``): in float64
+  it is off by ``e^-a <= 2e-9`` for ``20 < a < 37``, a relative error below 1e-10 of the costs it enters.
 """
 
 from __future__ import annotations
@@ -73,6 +75,18 @@ _LOG_TINY = -40.0
 ``-log(tau)`` to 2e-18 absolute, below float64's resolution at 40 (7e-15); and ``log(softplus(a)) = a`` to
 ``e^a / 2``. -40 is far above float32's subnormal range (``e^-87``), so ``tau`` never underflows on the exact
 branch."""
+
+_SOFTPLUS_THRESHOLD = 40.0
+"""``softplus(x)`` is returned as ``x`` above this. torch's default, 20, drops ``e^-20 = 2e-9``: far above
+float64's resolution at 20 (3.6e-15), so ``-log rho = softplus(-a)`` of a nearly empty sample (``a < -20``)
+was off by up to 2e-9 in float64. At 40 the dropped ``e^-40 = 4e-18`` is below float64's resolution at 40
+(7e-15). float16 / bfloat16 do not overflow in ``exp(x)`` for ``x < 40`` (checked on CPU; the losses compute
+in float32 or wider anyway)."""
+
+
+def _softplus(x: Tensor) -> Tensor:
+    return F.softplus(x, beta=1.0, threshold=_SOFTPLUS_THRESHOLD)
+
 
 _LOG2 = math.log(2.0)
 """Switch point of ``log1mexp`` (Maechler 2012): ``expm1`` form below it, ``log1p`` form above it."""
@@ -148,7 +162,7 @@ def log_softplus(logits: Float[Tensor, "*shape"]) -> Float[Tensor, "*shape"]:
     Example: ``a = 0`` gives ``log(log 2) = -0.366513``; ``a = -1e4`` gives ``-1e4`` where the literal form
     is ``log(0) = -inf`` in float32 and float64. The branch error is ``e^a / 2 < 3e-18``.
     """
-    direct = torch.log(F.softplus(logits.clamp_min(_LOG_TINY)))
+    direct = torch.log(_softplus(logits.clamp_min(_LOG_TINY)))
     return torch.where(logits < _LOG_TINY, logits, direct)
 
 
@@ -171,18 +185,23 @@ def neg_log_rho_from_logits(
         \\tau_i = \\frac{\\delta_i}{\\delta_0} \\operatorname{softplus}(a_i)
 
     At ``delta_i == delta0`` (or ``deltas=None``) this is ``softplus(-a_i)`` exactly, and that form is used.
-    Otherwise ``log tau = log(delta / delta0) + log_softplus(a)`` and, for ``log tau < -40``, ``-log rho =
-    -log tau`` (error ``tau / 2``); above it ``log1mexp``. Examples: ``a = 0`` at ``delta0`` gives
+    Otherwise, where ``log tau = log(delta / delta0) + log_softplus(a) < -40``, ``-log rho = -log tau`` (error
+    ``tau / 2``); above it ``log1mexp(tau)``. Examples: ``a = 0`` at ``delta0`` gives
     ``log 2 = 0.693147``; ``a = 0, delta = delta0 / 2`` gives ``-log(1 - 2^-0.5) = 1.227947``; ``a = -1e4``
     gives ``1e4 - log(delta / delta0)`` where the literal form is ``+inf``; ``a = +1e4`` gives 0.
 
     Where it breaks: ``deltas == 0`` gives ``+inf`` (an impossible event, see the module docstring).
     """
     if deltas is None:
-        return F.softplus(-logits)
-    log_tau = torch.log(deltas / delta0) + log_softplus(logits)
-    tau = torch.exp(log_tau.clamp_min(_LOG_TINY))
-    return torch.where(log_tau < _LOG_TINY, -log_tau, -_log1mexp(tau))
+        return _softplus(-logits)
+    ratio = deltas / delta0
+    log_tau = torch.log(ratio) + log_softplus(logits)
+    tiny = log_tau < _LOG_TINY
+    # tau itself, not exp(log_tau): the round trip through log puts a few ulps of log(tau) into tau, which
+    # -log rho ~ e^-tau turns into a 1e-5 relative error at a = 55 in float32. The placeholder 1.0 keeps
+    # log1mexp's gradient finite where tau underflows (that branch is not selected there).
+    tau = torch.where(tiny, torch.ones_like(log_tau), ratio * _softplus(logits))
+    return torch.where(tiny, -log_tau, -_log1mexp(tau))
 
 
 def _segment_logsumexp_with_extra(
@@ -403,7 +422,7 @@ def reference_mle_loss(
         log_transmittance = torch.zeros((), dtype=f64, device=a.device)
         costs = []
         for i in torch.nonzero(ray_indices == r).flatten().tolist():
-            tau_i = (d[i] / delta0) * F.softplus(a[i])
+            tau_i = (d[i] / delta0) * _softplus(a[i])
             rho_i = -torch.expm1(-tau_i)
             log_w_i = torch.log(rho_i) + log_transmittance
             colour_cost = ((z[r] - u[i]) ** 2).sum() / (2.0 * s**2)
