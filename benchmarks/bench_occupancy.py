@@ -1,6 +1,6 @@
 """Benchmark: poro_nerfstudio.occupancy.march_rays on CPU, coarse-block pass vs flat candidates vs a torch DDA.
 
-Run (from /work/main):  flock /tmp/poro_bench.lock env PYTHONPATH=. .venv/bin/python /tmp/occ_bench/bench_occupancy.py
+Run (from the repo root):  python benchmarks/bench_occupancy.py 4 8 16
 Scene: box [-1.5, 1.5]^3, grid 128^3 x 1 level, delta0 = diagonal / 512, 4096 rays from cameras on a sphere of
 radius 4 looking at the centre (40 deg field of view), jittered. Medians of REPEATS runs after one warm-up.
 """

@@ -241,6 +241,19 @@ class PoroNerfactoModel(Model):
             bg = "black"
         return rendering.get_background_color(bg, (num_rays, 3), device).expand(num_rays, 3)
 
+    def _early_stop_mask(self, logits: Tensor, ray_indices: Tensor, num_rays: int, deltas: Tensor) -> Optional[Tensor]:
+        """Samples to keep: those whose (exclusive) transmittance is still >= ``early_stop_eps``; None keeps all."""
+        if self.config.early_stop_eps <= 0 or logits.shape[0] == 0:
+            return None
+        _, transmittance = rendering.weights_from_logits_packed(
+            logits, ray_indices, num_rays, deltas=deltas, delta0=self.delta0
+        )
+        return transmittance >= self.config.early_stop_eps
+
+    @staticmethod
+    def _select(keep: Optional[Tensor], *tensors: Tensor) -> Tuple[Tensor, ...]:
+        return tensors if keep is None else tuple(t[keep] for t in tensors)
+
     def get_outputs(self, ray_bundle: RayBundle) -> Dict[str, Tensor | dict]:
         if self.training:
             self.camera_optimizer.apply_to_raybundle(ray_bundle)
@@ -264,15 +277,20 @@ class PoroNerfactoModel(Model):
             deltas = t_ends - t_starts
             t_mids = (t_starts + t_ends) / 2
             positions = rays_o[ray_indices] + rays_d[ray_indices] * t_mids[:, None]
-            if self.config.early_stop_eps > 0 and num_marched > 0:
-                # Early termination: transmittance is exclusive, so a sample is kept while T before it is high enough.
-                _, transmittance = rendering.weights_from_logits_packed(
-                    self.field.logits(positions), ray_indices, num_rays, deltas=deltas, delta0=self.delta0
-                )
-                keep = transmittance >= self.config.early_stop_eps
-                ray_indices, deltas, t_mids, positions = ray_indices[keep], deltas[keep], t_mids[keep], positions[keep]
-
-        logits, geo_features = self.field.logits_and_features(positions)
+        if torch.is_grad_enabled():
+            # Training: a cheap no-grad pass of the rho head finds where each ray terminates, then only the survivors
+            # are evaluated again with autograd (the backward pass is the expensive part).
+            with torch.no_grad():
+                keep = self._early_stop_mask(self.field.logits(positions), ray_indices, num_rays, deltas)
+            ray_indices, deltas, t_mids, positions = self._select(keep, ray_indices, deltas, t_mids, positions)
+            logits, geo_features = self.field.logits_and_features(positions)
+        else:
+            # Rendering: one pass of the rho head, then drop what early termination drops.
+            logits, geo_features = self.field.logits_and_features(positions)
+            keep = self._early_stop_mask(logits, ray_indices, num_rays, deltas)
+            ray_indices, deltas, t_mids, logits, geo_features = self._select(
+                keep, ray_indices, deltas, t_mids, logits, geo_features
+            )
         weights, transmittance = rendering.weights_from_logits_packed(
             logits, ray_indices, num_rays, deltas=deltas, delta0=self.delta0
         )
@@ -292,6 +310,11 @@ class PoroNerfactoModel(Model):
         per_ray = lambda values: rendering.accumulate_along_rays(  # noqa: E731
             values, None, ray_indices=ray_indices, num_rays=num_rays
         )
+        with torch.no_grad():
+            # Entropy of the termination distribution p = w / acc along each ray (sharper surfaces: lower).
+            wlogw = per_ray(torch.special.xlogy(weights.detach(), weights.detach()))
+            acc = accumulation.detach()
+            entropy = torch.where(acc > 0, torch.log(acc.clamp(min=1e-30)) - wlogw / acc.clamp(min=1e-30), 0.0)
         outputs: Dict[str, Tensor | dict] = {
             "rgb": rgb,
             "accumulation": accumulation,
@@ -299,6 +322,7 @@ class PoroNerfactoModel(Model):
             "marched_samples_per_ray": marched_per_ray,
             "samples_per_ray": per_ray(ones).detach(),
             "useful_samples_per_ray": per_ray((weights > USEFUL_WEIGHT).to(weights.dtype)).detach(),
+            "weight_entropy": entropy,
             # Packed per-sample tensors for the MLE loss; a dict, so whole-image rendering skips it.
             "samples": {
                 "logits": logits,

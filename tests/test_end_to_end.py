@@ -36,7 +36,7 @@ def train_cmd(out: Path, iters: int, *extra: str) -> list[str]:
         "--output-dir", str(out), "--experiment-name", "mic", "--timestamp", "run",
         "--max-num-iterations", str(iters), "--steps-per-save", "10",
         "--pipeline.datamanager.train-num-rays-per-batch", str(RAYS),
-        "--vis", "tensorboard", *extra,
+        "--pipeline.model.grid-resolution", "32", "--vis", "tensorboard", *extra,
     ]  # fmt: skip
 
 
