@@ -1,0 +1,103 @@
+"""Tier 4, wiring: the benchmark harness trains, evaluates, resumes and skips (a smoke test of its quick mode).
+
+The harness runs in-process for poro-nerfacto only, a handful of iterations on the bundled 100x100 mic scene, with
+2 evaluation views. No timing is asserted: the harness measures time, the test checks only what it writes.
+Also two worked examples of the report arithmetic (the scoreboard's crossing time, the ablation's winner).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+ITERS = (3, 6)  # two evaluation points, a few iterations each: the wiring, not the quality
+RAYS = 256  # rays per batch: the fewest that still fill a batch from every image now and then
+SMALL_MODEL = (
+    ("pipeline.model.num_levels", 4),  # a 4-level hash grid of 2^14 entries up to 128 cells: cheap to set up
+    ("pipeline.model.log2_hashmap_size", 14),
+    ("pipeline.model.max_res", 128),
+    ("pipeline.model.grid_resolution", 32),  # the occupancy grid's first update visits 32^3 cells, not 128^3
+    ("pipeline.model.delta0", 0.05),  # ~28 samples per ray instead of ~140: rendering 2 views takes seconds
+)  # the harness's wiring does not depend on the model's size; the test's run time does
+
+
+def load_script(name: str):
+    """Import ``benchmarks/<name>.py`` (a script folder, not a package) as module ``name``."""
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.spec_from_file_location(name, REPO / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+harness = load_script("harness")
+
+
+def test_harness_trains_resumes_and_skips(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    from poro_nerfstudio.data import BUNDLED_SCENE
+
+    runs, csv_path = tmp_path / "runs", tmp_path / "scoreboard.csv"
+    spec = lambda points: harness.RunSpec(  # noqa: E731
+        scene=BUNDLED_SCENE, method="poro-nerfacto-mse", points=points, unit="steps", eval_views=2, rays_per_batch=RAYS,
+        overrides=SMALL_MODEL,
+    )
+    # 1) train to the first point; 2) ask for both points: it resumes from the first point's checkpoint.
+    first = harness.run_many([spec(ITERS[:1])], runs, csv_path, keep_going=False)
+    assert first.errors == {} and first.unevaluated == {} and len(first.rows) == 1
+    second = harness.run_many([spec(ITERS)], runs, csv_path, keep_going=False)
+    assert second.errors == {} and second.unevaluated == {}
+
+    table = harness.read_csv(csv_path)
+    assert list(table[0].keys()) == list(harness.CSV_FIELDS)
+    assert [r["step"] for r in table] == [float(i) for i in ITERS]
+    assert [r["resumes"] for r in table] == [0.0, 1.0]
+    for r in table:
+        assert r["run_id"] == spec(ITERS).run_id and r["method"] == "poro-nerfacto-mse"
+        assert r["scene"] == "mic_100" and r["resolution"] == "100x100" and r["unit"] == "steps"
+        assert r["n_eval_views"] == 2 and r["eval_views"] == "r_0;r_96"  # views 0 and 12 of the 25 (every 8th)
+        assert set(harness.parse_per_view(r["per_view_psnr"])) == {"r_0", "r_96"}
+        assert 0 < r["psnr"] < 60 and 0 < r["ssim"] <= 1
+        assert r["train_time_s"] > 0 and r["train_rays_per_s"] > 0 and r["render_s_per_view"] > 0
+        assert r["rays_per_batch"] == RAYS
+        assert 0 < r["samples_per_ray"] <= r["marched_samples_per_ray"]
+        assert 0 <= r["silhouette_error"] <= 1 and 0 <= r["floater_mass"] <= 1 and r["weight_entropy"] >= 0
+        assert math.isfinite(r["train_loss"]) and r["device"] == "cpu" and r["notes"] is None
+    assert table[1]["train_time_s"] > table[0]["train_time_s"]
+    run_dir = runs / spec(ITERS).run_id
+    assert [p.name for p in run_dir.glob("*.ckpt")] == [f"step-{ITERS[-1]:09d}.ckpt"]  # only the last point's
+
+    # 3) the same request again: finished, so nothing is built or trained, and the CSV is unchanged.
+    def must_not_build(*args, **kwargs):
+        raise AssertionError("a finished run must be skipped without building a trainer")
+
+    before = csv_path.read_text()
+    monkeypatch.setattr(harness, "build_config", must_not_build)
+    again = harness.run_many([spec(ITERS)], runs, csv_path, keep_going=False)
+    assert again.errors == {} and again.rows == second.rows
+    assert csv_path.read_text() == before
+    assert harness.run(spec(ITERS), runs)["status"] == "skipped"
+
+
+def test_protocol_views_are_every_8th_of_200():
+    from poro_nerfstudio.data import BUNDLED_SCENE
+
+    names = harness.protocol_view_names(BUNDLED_SCENE)  # the bundled test split already holds only these
+    assert names == [f"r_{8 * i}" for i in range(25)]
+    assert harness.select_views(5, 25) == [0, 5, 10, 15, 20]
+    assert harness.select_views(30, 25) == list(range(25))
+
+
+def test_report_arithmetic_worked_examples():
+    scoreboard, ablation = load_script("scoreboard"), load_script("ablation_mle")
+    curve = [(60.0, 20.0), (120.0, 26.0)]
+    assert scoreboard.time_to_reach(curve, 24.0) == ("at", pytest.approx(100.0))  # 60 + (24 - 20) / 6 * 60
+    assert scoreboard.time_to_reach(curve, 19.0) == ("before", 60.0)
+    assert scoreboard.time_to_reach(curve, 27.0) == ("never", 120.0)
+    assert ablation.winner(25.0, 26.0, "higher") == "MLE" and ablation.winner(0.1, 0.2, "lower") == "MSE"
