@@ -18,7 +18,7 @@ from poro_nerfstudio.datamanager import PoroDataManagerConfig
 from poro_nerfstudio.model import PoroNerfactoModelConfig
 from poro_nerfstudio.trainer import PoroTrainerConfig
 
-MAX_ITERATIONS = 2000  # the bundled scene reaches >20 dB test PSNR well before this on 2 CPU cores
+MAX_ITERATIONS = 1000  # the bundled scene passes 20 dB test PSNR well before this on 2 CPU cores (README)
 
 poro_nerfacto = MethodSpecification(
     config=PoroTrainerConfig(
@@ -33,7 +33,7 @@ poro_nerfacto = MethodSpecification(
         pipeline=VanillaPipelineConfig(
             datamanager=PoroDataManagerConfig(
                 dataparser=PoroBlenderDataParserConfig(),
-                train_num_rays_per_batch=4096,
+                train_num_rays_per_batch=2048,  # CPU: more, cheaper steps beat fewer big ones early on
                 eval_num_rays_per_batch=4096,
             ),
             model=PoroNerfactoModelConfig(),

@@ -76,8 +76,9 @@ class PoroNerfactoModelConfig(ModelConfig):
     """Hash-grid levels."""
     features_per_level: int = 2
     """Features per hash-grid level."""
-    log2_hashmap_size: int = 19
-    """log2 of the hash table size per level."""
+    log2_hashmap_size: int = 17
+    """log2 of the hash table size per level. 2^17 (not nerfacto's 2^19): on a CPU the dense Adam step over the
+    table is a fixed cost per iteration, and 2^17 rows per level suffice for 200-400 px bounded scenes."""
     min_res: int = 16
     """Coarsest grid resolution."""
     max_res: int = 1024
@@ -95,16 +96,17 @@ class PoroNerfactoModelConfig(ModelConfig):
     init_accumulation: float = 0.5
     """Accumulation of a ray crossing the whole box at initialisation; sets the rho head's bias. In (0, 1)."""
     # -- skipping
-    grid_resolution: int = 128
-    """Occupancy grid cells per side and level."""
+    grid_resolution: int = 64
+    """Occupancy grid cells per side and level. 64 (not nerfacc's 128): a warm-up update evaluates every cell, which
+    costs 8x more at 128^3 on a CPU; at 64 a cell is about 4.6 delta0 wide on the Blender box."""
     grid_levels: Optional[int] = None
     """Cascaded occupancy-grid levels. None: 1 for bounded scenes, 4 for unbounded ones."""
     occ_thre: float = 0.01
     """A cell is empty when its running max of rho at delta0 is below this (clamped to the mean, as nerfacc)."""
     occ_ema_decay: float = 0.95
     """Decay of each cell's running max per grid update."""
-    occ_warmup_steps: int = 256
-    """Steps during which every cell is re-evaluated at each update."""
+    occ_warmup_steps: int = 128
+    """Steps during which every cell is re-evaluated at each update (nerfacc: 256; CPU runs are short)."""
     occ_update_every: int = 16
     """Update the occupancy grid every this many steps."""
     early_stop_eps: float = 1e-4

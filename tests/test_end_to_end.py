@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -30,13 +31,20 @@ def run(cmd: list[str], cwd: Path, timeout: int = 600) -> subprocess.CompletedPr
     return proc
 
 
+def flat(text: str) -> str:
+    """CLI output as one line: tyro and rich wrap messages in boxes, so drop the box drawing and the line breaks."""
+    return " ".join(re.sub(r"[\u2500-\u257f]", " ", text).split())
+
+
 def train_cmd(out: Path, iters: int, *extra: str) -> list[str]:
     return [
         str(BIN / "ns-train"), "poro-nerfacto",
         "--output-dir", str(out), "--experiment-name", "mic", "--timestamp", "run",
         "--max-num-iterations", str(iters), "--steps-per-save", "10",
         "--pipeline.datamanager.train-num-rays-per-batch", str(RAYS),
-        "--pipeline.model.grid-resolution", "32", "--vis", "tensorboard", *extra,
+        # A coarse lattice and a small grid keep ns-eval/ns-render of 25 views quick: this tests wiring, not quality.
+        "--pipeline.model.grid-resolution", "32", "--pipeline.model.delta0", "0.04",
+        "--pipeline.model.num-levels", "8", "--vis", "tensorboard", *extra,
     ]  # fmt: skip
 
 
@@ -100,23 +108,23 @@ def test_render_dataset_writes_images(trained: Path):
 
 @pytest.mark.skipif(shutil.which("ffmpeg") is None, reason="ns-render's camera-path modes need ffmpeg (see README)")
 def test_render_interpolate_writes_images(trained: Path):
+    # (nerfstudio 1.1.5's `spiral` fails on CPU with "expected scalar type Float but found Double", inside
+    # nerfstudio's get_spiral_path, whatever the model; `interpolate` is the camera-path mode that works.)
     out = trained / "renders_interp"
     run(
         [str(BIN / "ns-render"), "interpolate", "--load-config", str(trained / "config.yml"), "--output-path",
-         str(out), "--output-format", "images", "--interpolation-steps", "2", "--pose-source", "eval"],
+         str(out), "--output-format", "images", "--interpolation-steps", "1", "--pose-source", "eval"],
         cwd=trained,
     )  # fmt: skip
     frames = sorted(out.glob("*.jpg")) + sorted(out.glob("*.png"))
-    assert len(frames) >= 2
+    assert len(frames) >= 24, "one frame per step between the 25 eval poses"
 
 
 def test_resume_continues_from_checkpoint(trained: Path, tmp_path: Path):
     ckpt_dir = trained / "nerfstudio_models"
     out = tmp_path / "resumed"
     proc = run(train_cmd(out, 4, "--load-dir", str(ckpt_dir)), cwd=tmp_path)
-    assert f"Done loading Nerfstudio checkpoint from {ckpt_dir / f'step-{ITERS - 1:09d}.ckpt'}" in " ".join(
-        proc.stdout.split()
-    )
+    assert f"Done loading Nerfstudio checkpoint from {ckpt_dir / f'step-{ITERS - 1:09d}.ckpt'}" in flat(proc.stdout)
     resumed = sorted((out / "mic" / "poro-nerfacto" / "run" / "nerfstudio_models").glob("step-*.ckpt"))
     assert [c.name for c in resumed] == [f"step-{ITERS + 3:09d}.ckpt"], "training continued after the loaded step"
 
@@ -127,7 +135,7 @@ def test_missing_data_folder_is_a_clear_error(tmp_path: Path):
     proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert proc.returncode != 0
     text = proc.stdout + proc.stderr
-    assert f"--data {missing} is not a folder" in " ".join(text.split())
+    assert f"--data {missing} is not a folder" in flat(text)
 
 
 @pytest.mark.parametrize(
@@ -143,7 +151,7 @@ def test_bad_config_values_are_clear_errors(tmp_path: Path, flag: str, value: st
         train_cmd(tmp_path, 1, flag, value), cwd=tmp_path, capture_output=True, text=True, timeout=300
     )
     assert proc.returncode != 0
-    assert message in " ".join((proc.stdout + proc.stderr).split())
+    assert message in flat(proc.stdout + proc.stderr)
 
 
 def test_unknown_background_is_a_clear_error():
