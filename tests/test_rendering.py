@@ -457,7 +457,12 @@ def test_property_partition_of_unity_and_monotone(logits, delta_scale):
 @HYP
 @given(logits=_logit_arrays(), where=st.integers(0, 40), how=st.sampled_from(["logit", "delta"]))
 def test_property_empty_sample_changes_nothing(logits, where, how):
-    """An empty sample (logits = -inf, or deltas = 0) inserted anywhere leaves every other output bit-identical."""
+    """An empty sample (logits = -inf, or deltas = 0) inserted anywhere leaves every other output unchanged.
+
+    Unchanged up to a few ulps, not bit for bit: inserting a sample shifts the others to other SIMD lanes of the
+    vectorised scan and ``exp``, which round differently (seen on a clean CI machine: a 1-ulp change at 3.6e-8 in
+    float32). The tolerance is 4 ulps of each dtype, far below any real change an empty sample could make.
+    """
     a = torch.from_numpy(logits)
     where = min(where, a.shape[-1])
     deltas = torch.rand(a.shape, dtype=F64) + 0.1
@@ -467,8 +472,9 @@ def test_property_empty_sample_changes_nothing(logits, where, how):
     for dtype in (F64, torch.float32):
         w, t = weights_from_logits(a.to(dtype), deltas.to(dtype))
         w2, t2 = weights_from_logits(a2.to(dtype), d2.to(dtype))
-        assert torch.equal(torch.cat([w2[:, :where], w2[:, where + 1 :]], -1), w)
-        assert torch.equal(torch.cat([t2[:, :where], t2[:, where + 1 :]], -1), t)
+        ulps = 4 * torch.finfo(dtype).eps
+        torch.testing.assert_close(torch.cat([w2[:, :where], w2[:, where + 1 :]], -1), w, rtol=ulps, atol=0.0)
+        torch.testing.assert_close(torch.cat([t2[:, :where], t2[:, where + 1 :]], -1), t, rtol=ulps, atol=0.0)
         assert (w2[:, where] == 0).all()
 
 
