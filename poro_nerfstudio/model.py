@@ -275,7 +275,7 @@ class PoroNerfactoModel(Model):
                 cone_angle=self.cone_angle,
             )
             num_marched = ray_indices.shape[0]
-            marched_per_ray = torch.bincount(ray_indices, minlength=num_rays).to(rays_o.dtype)[:, None]
+            marched_indices = ray_indices
             deltas = t_ends - t_starts
             t_mids = (t_starts + t_ends) / 2
             positions = rays_o[ray_indices] + rays_d[ray_indices] * t_mids[:, None]
@@ -303,16 +303,15 @@ class PoroNerfactoModel(Model):
         rgb = rendering.composite_rgb(
             weights, torch.sigmoid(colour_logits), background, ray_indices=ray_indices, num_rays=num_rays,
             training=self.training,
-        )
-        if not self.training:
-            rgb = rgb.clamp(0.0, 1.0)
+        )  # in eval composite_rgb already clamps to [0, 1], as nerfstudio's renderer does
         accumulation = rendering.accumulate_along_rays(weights, None, ray_indices=ray_indices, num_rays=num_rays)
         depth = rendering.expected_depth(weights, t_mids, ray_indices=ray_indices, num_rays=num_rays)
-        ones = torch.ones_like(weights)
         per_ray = lambda values: rendering.accumulate_along_rays(  # noqa: E731
             values, None, ray_indices=ray_indices, num_rays=num_rays
         )
         with torch.no_grad():
+            counted = lambda indices: torch.bincount(indices, minlength=num_rays).to(rays_o.dtype)[:, None]  # noqa: E731
+            useful = ray_indices[weights.detach() > USEFUL_WEIGHT]
             # Entropy of the termination distribution p = w / acc along each ray (sharper surfaces: lower).
             wlogw = per_ray(torch.special.xlogy(weights.detach(), weights.detach()))
             acc = accumulation.detach()
@@ -321,9 +320,9 @@ class PoroNerfactoModel(Model):
             "rgb": rgb,
             "accumulation": accumulation,
             "depth": depth,
-            "marched_samples_per_ray": marched_per_ray,
-            "samples_per_ray": per_ray(ones).detach(),
-            "useful_samples_per_ray": per_ray((weights > USEFUL_WEIGHT).to(weights.dtype)).detach(),
+            "marched_samples_per_ray": counted(marched_indices),
+            "samples_per_ray": counted(ray_indices),
+            "useful_samples_per_ray": counted(useful),
             "weight_entropy": entropy,
             # Packed per-sample tensors for the MLE loss; a dict, so whole-image rendering skips it.
             "samples": {
