@@ -889,15 +889,25 @@ def protocol_notes(specs: Sequence[RunSpec]) -> List[str]:
 
 
 # -- command line -----------------------------------------------------------------------------------------------------
-def parse_method_map(items: Sequence[str], cast: Callable[[str], Any], flag: str) -> Dict[str, Any]:
-    """``["nerfacto=5", "poro-nerfacto-mse=25"]`` -> ``{"nerfacto": 5, ...}``, checking the method names."""
+def parse_method_map(items: Sequence[str], cast: Callable[[str], Any], flag: str) -> Dict[Tuple[str, str], Any]:
+    """``["nerfacto=5", "lego_400:nerfacto=1"]`` -> ``{("", "nerfacto"): 5, ("lego_400", "nerfacto"): 1}``.
+
+    A ``SCENE:`` prefix limits a value to one scene (by folder name); without it the value is for every scene.
+    Method names are checked; scene names are checked against the scenes by :func:`specs_from_args`.
+    """
     out = {}
     for item in items:
-        method, sep, value = item.partition("=")
+        key, sep, value = item.partition("=")
+        scene, _, method = key.rpartition(":")
         if not sep or method not in METHODS:
-            raise SystemExit(f"{flag} takes METHOD=VALUE with METHOD in {METHODS}; got {item!r}.")
-        out[method] = cast(value)
+            raise SystemExit(f"{flag} takes [SCENE:]METHOD=VALUE with METHOD in {METHODS}; got {item!r}.")
+        out[(scene, method)] = cast(value)
     return out
+
+
+def per_scene(values: Dict[Tuple[str, str], Any], scene: str, method: str, default: Any) -> Any:
+    """The value for ``method`` on ``scene``: the scene's own, else the all-scenes one, else ``default``."""
+    return values.get((scene, method), values.get(("", method), default))
 
 
 def parse_points(text: str) -> Tuple[float, ...]:
@@ -913,11 +923,13 @@ def add_common_arguments(parser: argparse.ArgumentParser, default_points: str, m
     if methods_help is not None:
         parser.add_argument("--methods", nargs="+", default=None, choices=METHODS, help=methods_help)
     parser.add_argument("--time-points", default=default_points, help="comma-separated training seconds")
-    parser.add_argument("--method-time-points", nargs="*", default=[], metavar="METHOD=T1,T2",
-                        help="per-method time points, e.g. nerfacto=600,1800")
+    parser.add_argument("--method-time-points", nargs="*", default=[], metavar="[SCENE:]METHOD=T1,T2",
+                        help="per-method (and per-scene) time points, e.g. nerfacto=600,1800 lego_400:nerfacto=300")
     parser.add_argument("--eval-views", type=int, default=PROTOCOL_VIEWS, help="protocol views per evaluation")
-    parser.add_argument("--method-eval-views", nargs="*", default=[], metavar="METHOD=N",
-                        help="per-method views, e.g. nerfacto=5")
+    parser.add_argument("--method-eval-views", nargs="*", default=[], metavar="[SCENE:]METHOD=N",
+                        help="per-method (and per-scene) views, e.g. nerfacto=5 lego_400:nerfacto=1")
+    parser.add_argument("--skip", nargs="*", default=[], metavar="SCENE:METHOD",
+                        help="method and scene pairs not to run, e.g. lego_400:poro-nerfacto-mle")
     parser.add_argument("--unit", choices=("s", "steps"), default="s", help="what the time points count")
     parser.add_argument("--rays-per-batch", type=int, default=None, help="override every method's rays per batch")
     parser.add_argument("--device", default="cpu")
@@ -935,27 +947,33 @@ def specs_from_args(args: argparse.Namespace, methods: Sequence[str], default_sc
     if args.quick:
         from poro_nerfstudio.data import BUNDLED_SCENE
 
-        scenes = [BUNDLED_SCENE]
-        points = {m: QUICK_POINTS_S for m in methods}
-        views = {m: QUICK_EVAL_VIEWS[m] for m in methods}
-        unit = "s"
-    else:
-        names = args.scenes or list(default_scenes)
-        scenes = [Path(n) if Path(n).is_dir() else args.data_root / n for n in names]
-        for s in scenes:
-            if not (s / "transforms_train.json").is_file():
-                raise SystemExit(f"scene {s} is not a Blender scene folder (no transforms_train.json); "
-                                 "pass scene folders, or names under --data-root.")
-        per_method = {**default_method_points, **parse_method_map(args.method_time_points, str, "--method-time-points")}
-        points = {m: parse_points(per_method.get(m, args.time_points)) for m in methods}
-        per_views = {**default_method_views, **parse_method_map(args.method_eval_views, int, "--method-eval-views")}
-        views = {m: per_views.get(m, args.eval_views) for m in methods}
-        unit = args.unit
+        return [
+            RunSpec(scene=BUNDLED_SCENE, method=m, points=QUICK_POINTS_S, unit="s", eval_views=QUICK_EVAL_VIEWS[m],
+                    rays_per_batch=args.rays_per_batch, seed=args.seed, device=args.device)
+            for m in methods
+        ]  # fmt: skip
+    names = args.scenes or list(default_scenes)
+    scenes = [Path(n) if Path(n).is_dir() else args.data_root / n for n in names]
+    for s in scenes:
+        if not (s / "transforms_train.json").is_file():
+            raise SystemExit(f"scene {s} is not a Blender scene folder (no transforms_train.json); "
+                             "pass scene folders, or names under --data-root.")
+    points = {("", m): p for m, p in default_method_points.items()}
+    points.update(parse_method_map(args.method_time_points, str, "--method-time-points"))
+    views = {("", m): v for m, v in default_method_views.items()}
+    views.update(parse_method_map(args.method_eval_views, int, "--method-eval-views"))
+    skip = set(getattr(args, "skip", None) or [])
+    scene_names = {s.resolve().name for s in scenes}
+    for key in [k for k in (*points, *views) if k[0]] + [tuple(x.rpartition(":")[::2]) for x in skip]:
+        if key[0] not in scene_names:
+            raise SystemExit(f"scene {key[0]!r} in a per-scene setting is not one of the scenes {sorted(scene_names)}.")
     return [
-        RunSpec(scene=s, method=m, points=points[m], unit=unit, eval_views=views[m], rays_per_batch=args.rays_per_batch,
-                seed=args.seed, device=args.device)
+        RunSpec(scene=s, method=m, points=parse_points(per_scene(points, s.resolve().name, m, args.time_points)),
+                unit=args.unit, eval_views=per_scene(views, s.resolve().name, m, args.eval_views),
+                rays_per_batch=args.rays_per_batch, seed=args.seed, device=args.device)
         for s in scenes
         for m in methods
+        if f"{s.resolve().name}:{m}" not in skip
     ]  # fmt: skip
 
 

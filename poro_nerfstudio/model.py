@@ -96,6 +96,9 @@ class PoroNerfactoModelConfig(ModelConfig):
     init_accumulation: float = 0.5
     """Accumulation of a ray crossing the whole box at initialisation; sets the rho head's bias. In (0, 1)."""
     # -- skipping
+    skip_empty_space: bool = True
+    """March only through occupied cells of the occupancy grid. False: uniform sampling, every ``delta0`` step between
+    the ray's bounds (the grid is neither read nor updated); for comparisons, about 10x slower on Blender scenes."""
     grid_resolution: int = 64
     """Occupancy grid cells per side and level. 64 (not nerfacc's 128): a warm-up update evaluates every cell, which
     costs 8x more at 128^3 on a CPU; at 64 a cell is about 4.6 delta0 wide on the Blender box."""
@@ -219,6 +222,8 @@ class PoroNerfactoModel(Model):
 
     def get_training_callbacks(self, training_callback_attributes: TrainingCallbackAttributes) -> List[TrainingCallback]:
         def update_occupancy_grid(step: int) -> None:
+            if not self.config.skip_empty_space:
+                return
             self.occupancy_grid.update_every_n_steps(
                 step=step,
                 rho_fn=self.field.rho,
@@ -271,7 +276,8 @@ class PoroNerfactoModel(Model):
             t_max = torch.where(hit, t_max.clamp(max=self.config.far_plane), t_min)
             jitter = torch.rand(num_rays, device=device) if self.training else False
             t_starts, t_ends, ray_indices = march_rays(
-                rays_o, rays_d, t_min, t_max, self.delta0, grid=self.occupancy_grid, jitter=jitter,
+                rays_o, rays_d, t_min, t_max, self.delta0,
+                grid=self.occupancy_grid if self.config.skip_empty_space else None, jitter=jitter,
                 cone_angle=self.cone_angle,
             )
             num_marched = ray_indices.shape[0]

@@ -101,3 +101,30 @@ def test_report_arithmetic_worked_examples():
     assert scoreboard.time_to_reach(curve, 19.0) == ("before", 60.0)
     assert scoreboard.time_to_reach(curve, 27.0) == ("never", 120.0)
     assert ablation.winner(25.0, 26.0, "higher") == "MLE" and ablation.winner(0.1, 0.2, "lower") == "MSE"
+
+
+def test_per_scene_points_views_and_skips(tmp_path: Path):
+    # Two scene folders; nerfacto gets 600,1800 s and 3 views everywhere but lego_400 (300 s, 1 view), and the MLE
+    # run on lego_400 is skipped. A per-scene setting for a scene not in the list is an error, not silently unused.
+    for name in ("lego_200", "lego_400"):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "transforms_train.json").write_text("{}")
+    parser = __import__("argparse").ArgumentParser()
+    harness.add_common_arguments(parser, default_points="60,600", methods_help="")
+    args = parser.parse_args([
+        "--data-root", str(tmp_path), "--scenes", "lego_200", "lego_400",
+        "--method-time-points", "nerfacto=600,1800", "lego_400:nerfacto=300",
+        "--method-eval-views", "nerfacto=3", "lego_400:nerfacto=1", "--skip", "lego_400:poro-nerfacto-mle",
+    ])  # fmt: skip
+    specs = harness.specs_from_args(args, ["poro-nerfacto-mse", "poro-nerfacto-mle", "nerfacto"], [], {}, {})
+    got = {(s.scene_name, s.method): (s.points, s.eval_views) for s in specs}
+    assert got == {
+        ("lego_200", "poro-nerfacto-mse"): ((60.0, 600.0), 25),
+        ("lego_200", "poro-nerfacto-mle"): ((60.0, 600.0), 25),
+        ("lego_200", "nerfacto"): ((600.0, 1800.0), 3),
+        ("lego_400", "poro-nerfacto-mse"): ((60.0, 600.0), 25),
+        ("lego_400", "nerfacto"): ((300.0,), 1),
+    }
+    args.method_eval_views = ["mic_200:nerfacto=1"]
+    with pytest.raises(SystemExit, match="'mic_200' in a per-scene setting"):
+        harness.specs_from_args(args, ["nerfacto"], [], {}, {})

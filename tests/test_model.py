@@ -1,0 +1,158 @@
+"""Tier 2-3, the model's skipping: early termination and the occupancy grid change the image by a bounded amount.
+
+The model is built as ns-train builds it (``PoroNerfactoModelConfig.setup`` on the Blender scene box), then its
+learnt field is replaced by an analytic one, :class:`BallField`: a ball of rho = 1 in empty space, with a smooth
+shell and a colour that varies with position and direction. That makes the true image known in shape, the skipped
+mass computable, and the tests independent of training.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from torch import Tensor, nn
+
+from nerfstudio.cameras.rays import RayBundle
+from nerfstudio.data.scene_box import SceneBox
+
+from poro_nerfstudio.data import SCENE_BOUNDED_KEY
+from poro_nerfstudio.model import PoroNerfactoModelConfig
+
+BOX = 1.5  # the Blender scene box, [-1.5, 1.5]^3
+DELTA0 = 2 * BOX * math.sqrt(3) / 512  # the model's default delta0 on that box: 0.0101
+
+
+class BallField(nn.Module):
+    """An analytic porosity field: logit ``a(x) = k (r0 - |x - c|)``, colour logits from position and direction.
+
+    ``k`` sets the shell: rho = sigmoid(a) falls from 0.5 at the surface to 0.01 (the grid's threshold) at
+    ``4.6 / k`` outside it. The geometry features are the position itself, so the colour head is a fixed linear map.
+    """
+
+    def __init__(self, centre=(0.2, -0.1, 0.05), radius: float = 0.3, sharpness: float = 200.0) -> None:
+        super().__init__()
+        self.register_buffer("centre", torch.tensor(centre))
+        self.radius, self.sharpness = radius, sharpness
+
+    def logits_and_features(self, positions: Tensor) -> tuple[Tensor, Tensor]:
+        r = (positions - self.centre).norm(dim=-1)
+        return self.sharpness * (self.radius - r), positions
+
+    def logits(self, positions: Tensor) -> Tensor:
+        return self.logits_and_features(positions)[0]
+
+    def rho(self, positions: Tensor) -> Tensor:
+        return torch.sigmoid(self.logits(positions))
+
+    def colour_logits(self, geo_features: Tensor, directions: Tensor, camera_indices=None) -> Tensor:
+        return 4.0 * (geo_features - self.centre) + directions
+
+
+def make_model(field: nn.Module, **config) -> torch.nn.Module:
+    """A poro-nerfacto model on the Blender box, as ns-train sets it up, with ``field`` in place of the hash grid."""
+    scene_box = SceneBox(aabb=torch.tensor([[-BOX] * 3, [BOX] * 3]))
+    cfg = PoroNerfactoModelConfig(**config)
+    model = cfg.setup(scene_box=scene_box, num_train_data=4, metadata={SCENE_BOUNDED_KEY: True})
+    model.field = field
+    return model
+
+
+def camera_rays(num: int, seed: int = 0) -> RayBundle:
+    """``num`` x ``num`` rays of a pinhole camera at radius 4 looking at the origin (a Blender-like view)."""
+    origin = torch.tensor([0.0, -4.0, 0.5])
+    forward = -origin / origin.norm()
+    right = torch.linalg.cross(forward, torch.tensor([0.0, 0.0, 1.0]))
+    right = right / right.norm()
+    up = torch.linalg.cross(right, forward)
+    s = torch.linspace(-0.35, 0.35, num)  # about a 39-degree field of view: the box fills the image
+    u, v = torch.meshgrid(s, s, indexing="xy")
+    d = forward + u[..., None] * right + v[..., None] * up
+    d = (d / d.norm(dim=-1, keepdim=True)).reshape(-1, 3)
+    n = d.shape[0]
+    return RayBundle(
+        origins=origin.expand(n, 3).clone(),
+        directions=d,
+        pixel_area=torch.full((n, 1), 1e-6),
+        camera_indices=torch.zeros(n, 1, dtype=torch.long),
+    )
+
+
+def render(model, rays: RayBundle, training: bool, seed: int = 0) -> dict:
+    """One forward pass, in training mode (jittered, two-pass) or eval mode, with a fixed jitter seed."""
+    model.train(training)
+    torch.manual_seed(seed)
+    with torch.set_grad_enabled(training):
+        out = model.get_outputs(rays)
+    return {k: v.detach() for k, v in out.items() if isinstance(v, Tensor)}
+
+
+def fill_grid(model, updates: int = 32) -> None:
+    """Warm-up updates of the occupancy grid from the analytic field (every cell, jittered, EMA of the max)."""
+    torch.manual_seed(1)
+    for step in range(updates):
+        model.occupancy_grid.update(step=step, rho_fn=model.field.rho, warmup_steps=10**9)
+
+
+@pytest.mark.parametrize("training", [False, True], ids=["eval", "train"])
+@pytest.mark.parametrize("sharpness", [20.0, 200.0])
+def test_early_termination_changes_composites_by_at_most_eps(training: bool, sharpness: float):
+    # Dropping the samples after T < eps removes at most T_cut * |c - background| <= eps of colour per channel and
+    # T_cut <= eps of accumulation: 1e-4 is the bound the issue asks for, no slack added.
+    eps = 1e-4
+    field = BallField(sharpness=sharpness)
+    with_et = make_model(field, early_stop_eps=eps)
+    without = make_model(field, early_stop_eps=0.0)
+    fill_grid(with_et)
+    without.occupancy_grid.load_state_dict(with_et.occupancy_grid.state_dict())
+    rays = camera_rays(48)
+    a, b = render(with_et, rays, training), render(without, rays, training)
+    assert torch.equal(a["marched_samples_per_ray"], b["marched_samples_per_ray"]), "same jitter, same march"
+    dropped = (b["samples_per_ray"] - a["samples_per_ray"]).sum().item()
+    assert dropped > 0.3 * b["samples_per_ray"].sum().item(), "the opaque ball must make early termination bite"
+    assert (a["rgb"] - b["rgb"]).abs().max().item() <= eps
+    assert (a["accumulation"] - b["accumulation"]).abs().max().item() <= eps
+    assert b["accumulation"].max().item() > 1 - 1e-6, "some rays must hit the ball and become opaque"
+
+
+@pytest.mark.parametrize(
+    ("sharpness", "max_tol", "mean_tol"),
+    [
+        # A soft shell (rho from 0.5 to 0.01 over 0.023, 2.3 steps): a ray grazing it crosses several steps whose
+        # rho is just below the grid's 0.01 threshold, in cells the grid calls empty, and loses their mass; that is
+        # what the threshold means. Measured: max |rgb diff| 1.1e-2 (max |acc diff| 1.6e-2) on a few grazing
+        # pixels, mean 1.8e-5. Tolerances about 2-5x those.
+        (200.0, 3e-2, 1e-4),
+        # A sharp surface, as training makes (shell 0.005 thick, half a step): measured max 5.2e-5, mean 1.6e-7.
+        (1000.0, 5e-4, 2e-6),
+    ],
+)
+def test_skipping_matches_uniform_sampling_on_a_mostly_empty_scene(sharpness: float, max_tol: float, mean_tol: float):
+    # A ball of radius 0.3 in the 3-unit box: 0.4% of its volume. The grid (64^3 cells of 0.047, 32 warm-up
+    # updates) keeps the cells where rho reaches the threshold min(0.01, mean occupancy).
+    field = BallField(sharpness=sharpness)
+    skipping = make_model(field)
+    uniform = make_model(field, skip_empty_space=False, early_stop_eps=0.0)
+    fill_grid(skipping)
+    rays = camera_rays(64)
+    a, b = render(skipping, rays, training=False), render(uniform, rays, training=False)
+    assert b["accumulation"].max().item() > 0.999 and b["accumulation"].min().item() < 1e-6, "ball and empty pixels"
+    rgb_err = (a["rgb"] - b["rgb"]).abs()
+    assert rgb_err.max().item() <= max_tol
+    assert rgb_err.mean().item() <= mean_tol
+    assert (a["accumulation"] - b["accumulation"]).abs().max().item() <= 2 * max_tol
+    # Far fewer samples: uniform marches every delta0 step inside the box, 276 per ray on average here; skipping
+    # keeps under one (0.4-0.7 measured: most rays miss the ball, and early termination stops the rest).
+    assert b["samples_per_ray"].mean().item() > 200
+    assert a["samples_per_ray"].mean().item() < b["samples_per_ray"].mean().item() / 50
+
+
+def test_uniform_sampling_does_not_touch_the_grid():
+    model = make_model(BallField(), skip_empty_space=False)
+    before = {k: v.clone() for k, v in model.occupancy_grid.state_dict().items()}
+    callback = model.get_training_callbacks(None)[0]  # the attributes are not used by the grid callback
+    for step in range(40):
+        callback.run_callback_at_location(step, callback.where_to_run[0])
+    after = model.occupancy_grid.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)
