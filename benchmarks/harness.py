@@ -17,7 +17,8 @@ views, the same for every method; a per-method subset of them where evaluation i
 - render seconds per view (median over the views, with ``model.get_outputs_for_camera``);
 - training rays per second since the previous point;
 - samples per ray: poro-nerfacto reports them per pixel (``samples_per_ray`` after skipping and early termination,
-  ``marched_samples_per_ray`` before early termination); nerfacto's are fixed by its config;
+  ``marched_samples_per_ray`` before early termination, ``useful_samples_per_ray`` those with weight above 1e-4);
+  nerfacto's are fixed by its config;
 - geometry from the ground-truth alpha: silhouette error ``mean |acc - alpha|``, floater mass ``mean(acc where
   alpha == 0)`` (for every method that outputs ``accumulation``), and the mean entropy of the termination
   distribution over object pixels (``alpha > 0.5``) where the model outputs ``weight_entropy`` (poro-nerfacto).
@@ -131,7 +132,7 @@ CSV_FIELDS = (
     "run_id", "scene", "resolution", "method", "point", "unit", "step", "train_time_s", "psnr", "ssim",
     "n_eval_views", "eval_views", "per_view_psnr", "render_s_per_view", "train_rays_per_s", "rays_per_batch",
     "samples_per_ray", "marched_samples_per_ray", "proposal_samples_per_ray", "silhouette_error", "floater_mass",
-    "weight_entropy", "train_loss", "train_psnr", "device", "resumes", "commit", "notes",
+    "weight_entropy", "train_loss", "train_psnr", "device", "resumes", "commit", "notes", "useful_samples_per_ray",
 )  # fmt: skip
 
 
@@ -440,7 +441,7 @@ def evaluate(model: Any, dataset: Any, views: Sequence[int]) -> Dict[str, Any]:
 
     device = torch.device(model.device)
     psnrs, ssims, seconds, sil, floaters, entropies = [], [], [], [], [], []
-    spr, marched = [], []
+    spr, marched, useful = [], [], []
     for i in views:
         gt_rgb, alpha = load_ground_truth(dataset.image_filenames[i])
         camera = dataset.cameras[i : i + 1].to(device)
@@ -467,6 +468,8 @@ def evaluate(model: Any, dataset: Any, views: Sequence[int]) -> Dict[str, Any]:
             spr.append(float(outputs["samples_per_ray"].float().mean()))
         if "marched_samples_per_ray" in outputs:
             marched.append(float(outputs["marched_samples_per_ray"].float().mean()))
+        if "useful_samples_per_ray" in outputs:
+            useful.append(float(outputs["useful_samples_per_ray"].float().mean()))
     mean = lambda xs: float(statistics.fmean(xs)) if xs else None  # noqa: E731
     names = [Path(dataset.image_filenames[i]).stem for i in views]
     return {
@@ -481,6 +484,7 @@ def evaluate(model: Any, dataset: Any, views: Sequence[int]) -> Dict[str, Any]:
         "weight_entropy": mean(entropies),
         "samples_per_ray": mean(spr),
         "marched_samples_per_ray": mean(marched),
+        "useful_samples_per_ray": mean(useful),
     }
 
 
@@ -832,7 +836,8 @@ def eval_view_names(row: Dict[str, Any]) -> List[str]:
 
 
 def plot_panels(path: Path, title: str, panels: Sequence[Dict[str, Any]]) -> None:
-    """One figure, one panel per dict: ``{"title", "ylabel", "series": {label: [(seconds, value), ...]}}``."""
+    """One figure, one panel per dict: ``{"title", "ylabel", "series": {label: [(seconds, value), ...]}}``, and
+    optionally ``"xlabel"`` (default: training time) and ``"logy"``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -849,7 +854,7 @@ def plot_panels(path: Path, title: str, panels: Sequence[Dict[str, Any]]) -> Non
             if points:
                 xs, ys = zip(*points)
                 ax.plot(xs, ys, marker="o", label=label, color=METHOD_COLOURS.get(label))
-        ax.set_xlabel("training time (s)")
+        ax.set_xlabel(panel.get("xlabel", "training time (s)"))
         ax.set_ylabel(panel["ylabel"])
         ax.set_title(panel["title"])
         if panel.get("logy"):

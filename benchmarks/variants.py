@@ -1,0 +1,196 @@
+"""Variants: poro-nerfacto with one setting changed at a time, trained side by side through :mod:`harness`.
+
+Each *study* is a list of variants (a label and config overrides) of ``poro-nerfacto-mse`` on one scene, trained to
+the same points and evaluated on the same protocol views (every 8th test view, white background):
+
+``skipping`` (issue #5), at equal **iterations** (``--unit steps``): what empty-space skipping costs in quality and
+buys in speed.
+
+=====================  ==============================================================================
+variant                settings
+=====================  ==============================================================================
+skipping (default)     occupancy grid + early termination (the defaults)
+grid, no early stop    ``early_stop_eps = 0``: every sample the grid keeps is evaluated with autograd
+uniform                ``skip_empty_space = False, early_stop_eps = 0``: every ``delta0`` step in the box
+=====================  ==============================================================================
+
+``field`` (issue #4), at equal **training time**: the hash grid's and the MLPs' sizes, one at a time around the
+defaults (16 levels, 2^17 rows per level, finest resolution 1024, MLP widths 64).
+
+Outputs under ``--out-dir`` (``benchmarks/results``), prefix = the study's name: ``.csv`` (the harness's rows plus
+``variant``), ``.md`` (header facts; a quality table and a speed table) and ``_<scene>.png`` (test PSNR against
+training time and against iterations, one line per variant).
+
+Usage::
+
+    flock /tmp/poro_bench.lock .venv/bin/python benchmarks/variants.py skipping
+    flock /tmp/poro_bench.lock .venv/bin/python benchmarks/variants.py field
+    ... variants.py field --scene mic_200 --points 60,120     # another scene or budget
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence, Tuple
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import harness  # noqa: E402
+from harness import fmt  # noqa: E402
+
+METHOD = "poro-nerfacto-mse"
+M = "pipeline.model."
+
+
+@dataclass(frozen=True)
+class Study:
+    """Variants of poro-nerfacto compared at the same points."""
+
+    variants: Tuple[Tuple[str, Tuple[Tuple[str, Any], ...]], ...]
+    """(label, overrides) pairs; the first is the reference the others are compared with."""
+    scene: str
+    points: str
+    unit: str
+    rays_per_batch: Optional[int]
+    question: str
+
+
+STUDIES: Dict[str, Study] = {
+    "skipping": Study(
+        variants=(
+            ("skipping (default)", ()),
+            ("grid, no early stop", ((M + "early_stop_eps", 0.0),)),
+            ("uniform", ((M + "skip_empty_space", False), (M + "early_stop_eps", 0.0))),
+        ),
+        scene="lego_200",
+        points="250,500",
+        unit="steps",
+        rays_per_batch=1024,  # uniform sampling evaluates ~140 samples per ray with autograd: ~1 s per 1024 rays
+        question="Does empty-space skipping lose quality against uniform sampling at the same iterations?",
+    ),
+    "field": Study(
+        variants=(
+            ("default", ()),
+            ("8 levels", ((M + "num_levels", 8),)),
+            ("12 levels", ((M + "num_levels", 12),)),
+            ("table 2^15", ((M + "log2_hashmap_size", 15),)),
+            ("table 2^19", ((M + "log2_hashmap_size", 19),)),
+            ("max_res 512", ((M + "max_res", 512),)),
+            ("max_res 2048", ((M + "max_res", 2048),)),
+            ("MLP widths 32", ((M + "hidden_dim", 32), (M + "hidden_dim_color", 32))),
+            ("MLP widths 128", ((M + "hidden_dim", 128), (M + "hidden_dim_color", 128))),
+        ),
+        scene="lego_200",
+        points="120",
+        unit="s",
+        rays_per_batch=None,
+        question="Which hash-grid and MLP sizes give the best test PSNR for a fixed training time?",
+    ),
+}
+
+
+def specs_for(study: Study, args: argparse.Namespace) -> List[Tuple[str, harness.RunSpec]]:
+    """(label, RunSpec) per variant."""
+    scene = Path(args.scene) if Path(args.scene).is_dir() else args.data_root / args.scene
+    if not (scene / "transforms_train.json").is_file():
+        raise SystemExit(f"scene {scene} is not a Blender scene folder (no transforms_train.json).")
+    rays = args.rays_per_batch if args.rays_per_batch is not None else study.rays_per_batch
+    return [
+        (label, harness.RunSpec(scene=scene, method=METHOD, points=harness.parse_points(args.points), unit=study.unit,
+                                eval_views=args.eval_views, rays_per_batch=rays, seed=args.seed, device=args.device,
+                                overrides=overrides))
+        for label, overrides in study.variants
+    ]  # fmt: skip
+
+
+def labelled_rows(results: harness.Results, labelled: Sequence[Tuple[str, harness.RunSpec]]) -> List[Dict[str, Any]]:
+    label_of = {spec.run_id: label for label, spec in labelled}
+    rows = []
+    for r in results.rows:
+        label = label_of[r["run_id"]]
+        rows.append(dict(r, variant=label, notes=f"variant: {label}" + (f"; {r['notes']}" if r.get("notes") else "")))
+    return rows
+
+
+def quality_and_speed(rows: Sequence[Dict[str, Any]], labels: Sequence[str]) -> Tuple[str, str]:
+    """The two Markdown tables: quality at every point (with the difference to the first variant), and speed."""
+    ref = {float(r["point"]): r for r in rows if r["variant"] == labels[0]}
+    quality, speed = [], []
+    for label in labels:
+        for r in (r for r in rows if r["variant"] == label):
+            base = ref.get(float(r["point"]))
+            diff = r["psnr"] - base["psnr"] if base is not None and None not in (r["psnr"], base["psnr"]) else None
+            quality.append([label, f"{float(r['point']):g}", int(r["step"]), fmt(r["train_time_s"], 1), fmt(r["psnr"]),
+                            fmt(diff), fmt(r["ssim"], 4), fmt(r["silhouette_error"], 4), fmt(r["floater_mass"], 4)])
+            useful = (r["useful_samples_per_ray"] / r["samples_per_ray"]
+                      if r.get("useful_samples_per_ray") is not None and r["samples_per_ray"] else None)
+            speed.append([label, f"{float(r['point']):g}", fmt(r["train_rays_per_s"], 0),
+                          fmt(r["render_s_per_view"], 2), fmt(r["marched_samples_per_ray"], 1),
+                          fmt(r["samples_per_ray"], 1), fmt(r.get("useful_samples_per_ray"), 2), fmt(useful, 3)])
+    q = harness.markdown_table(["variant", "point", "step", "train s", "PSNR", "PSNR - first", "SSIM",
+                                "silhouette err", "floater mass"], quality)  # fmt: skip
+    s = harness.markdown_table(["variant", "point", "train rays/s (since previous point)", "render s/view",
+                                "marched/ray", "evaluated/ray", "useful/ray (w > 1e-4)", "useful fraction"], speed)
+    return q, s
+
+
+def write_report(name: str, study: Study, labelled, rows, results: harness.Results, out_dir: Path,
+                 facts: Dict[str, str]) -> List[Path]:  # fmt: skip
+    labels = [label for label, _ in labelled]
+    scene = labelled[0][1].scene_name
+    settings = "; ".join(f"{label}: " + (", ".join(f"{k.removeprefix(M)}={v}" for k, v in spec.overrides) or "defaults")
+                         for label, spec in labelled)  # fmt: skip
+    notes = harness.protocol_notes([spec for _, spec in labelled][:1]) + [f"variants: {settings}"]
+    md = [harness.markdown_header(f"Variants of poro-nerfacto: {name} study on {scene}", facts, notes)]
+    md.append(f"\n{study.question}\n")
+    md.append(harness.problems_markdown(results))
+    q, s = quality_and_speed(rows, labels)
+    md.append("\n## Quality (every evaluated point; PSNR - first: against the first variant at the same point)\n" + q)
+    md.append("\n## Speed (evaluated samples: after skipping and early termination; useful: weight above 1e-4)\n" + s)
+    path = out_dir / f"{name}.md"
+    harness.write_text(path, "".join(md))
+    series = lambda key: {label: [(float(r[key]), r["psnr"]) for r in rows if r["variant"] == label]  # noqa: E731
+                          for label in labels}  # fmt: skip
+    png = out_dir / f"{name}_{scene}.png"
+    harness.plot_panels(png, f"{name} study on {scene}: test PSNR\n{facts['machine']}; torch {facts['torch']}; "
+                             f"commit {facts['commit']}",
+                        [{"title": "against training time", "ylabel": "PSNR (dB)", "series": series("train_time_s")},
+                         {"title": "against iterations", "ylabel": "PSNR (dB)", "series": series("step"),
+                          "xlabel": "iterations"}])  # fmt: skip
+    return [path, png]
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("study", choices=sorted(STUDIES))
+    parser.add_argument("--scene", default=None, help="scene name under --data-root, or a folder (default: the study's)")
+    parser.add_argument("--points", default=None, help="comma-separated points (default: the study's)")
+    parser.add_argument("--data-root", type=Path, default=harness.DEFAULT_DATA_ROOT)
+    parser.add_argument("--eval-views", type=int, default=harness.PROTOCOL_VIEWS)
+    parser.add_argument("--rays-per-batch", type=int, default=None)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--seed", type=int, default=42)
+    parser.add_argument("--runs-dir", type=Path, default=harness.DEFAULT_RUNS_DIR)
+    parser.add_argument("--out-dir", type=Path, default=harness.DEFAULT_RESULTS_DIR)
+    args = parser.parse_args(argv)
+    study = STUDIES[args.study]
+    args.scene = args.scene or study.scene
+    args.points = args.points or study.points
+    harness.quiet_warnings()
+    labelled = specs_for(study, args)
+    facts = harness.machine_facts()
+    t0 = time.perf_counter()
+    csv_path = args.out_dir / f"{args.study}.csv"
+    results = harness.run_many([spec for _, spec in labelled], args.runs_dir, csv_path)
+    rows = labelled_rows(results, labelled)
+    harness.write_csv(csv_path, rows)  # the variant label is not a harness column: the CSV has it in "notes"
+    written = write_report(args.study, study, labelled, rows, results, args.out_dir, facts)
+    return harness.print_summary(results, [csv_path, *written], time.perf_counter() - t0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
