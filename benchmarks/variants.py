@@ -56,6 +56,7 @@ class Study:
     points: str
     unit: str
     rays_per_batch: Optional[int]
+    eval_views: int
     question: str
 
 
@@ -67,9 +68,10 @@ STUDIES: Dict[str, Study] = {
             ("uniform", ((M + "skip_empty_space", False), (M + "early_stop_eps", 0.0))),
         ),
         scene="lego_200",
-        points="250,500",
+        points="500",
         unit="steps",
         rays_per_batch=1024,  # uniform sampling evaluates ~140 samples per ray with autograd: ~1 s per 1024 rays
+        eval_views=25,  # uniform sampling renders a 200x200 view in about 10 s: one point, all 25 views
         question="Does empty-space skipping lose quality against uniform sampling at the same iterations?",
     ),
     "field": Study(
@@ -88,6 +90,7 @@ STUDIES: Dict[str, Study] = {
         points="120",
         unit="s",
         rays_per_batch=None,
+        eval_views=13,  # every other protocol view: 9 variants x 25 views would add 40 s per variant
         question="Which hash-grid and MLP sizes give the best test PSNR for a fixed training time?",
     ),
 }
@@ -101,8 +104,8 @@ def specs_for(study: Study, args: argparse.Namespace) -> List[Tuple[str, harness
     rays = args.rays_per_batch if args.rays_per_batch is not None else study.rays_per_batch
     return [
         (label, harness.RunSpec(scene=scene, method=METHOD, points=harness.parse_points(args.points), unit=study.unit,
-                                eval_views=args.eval_views, rays_per_batch=rays, seed=args.seed, device=args.device,
-                                overrides=overrides))
+                                eval_views=args.eval_views or study.eval_views, rays_per_batch=rays, seed=args.seed,
+                                device=args.device, overrides=overrides))
         for label, overrides in study.variants
     ]  # fmt: skip
 
@@ -170,7 +173,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--scene", default=None, help="scene name under --data-root, or a folder (default: the study's)")
     parser.add_argument("--points", default=None, help="comma-separated points (default: the study's)")
     parser.add_argument("--data-root", type=Path, default=harness.DEFAULT_DATA_ROOT)
-    parser.add_argument("--eval-views", type=int, default=harness.PROTOCOL_VIEWS)
+    parser.add_argument("--eval-views", type=int, default=None, help="protocol views (default: the study's)")
     parser.add_argument("--rays-per-batch", type=int, default=None)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--seed", type=int, default=42)

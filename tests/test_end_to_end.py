@@ -129,6 +129,26 @@ def test_resume_continues_from_checkpoint(trained: Path, tmp_path: Path):
     assert [c.name for c in resumed] == [f"step-{ITERS + 3:09d}.ckpt"], "training continued after the loaded step"
 
 
+def test_mle_loss_through_train_eval_render(tmp_path: Path):
+    # The loss switch reaches the model through ns-train, is saved in config.yml, and the MLE run evaluates and
+    # renders like the MSE one (ns-eval and ns-render rebuild the model from that config).
+    run(train_cmd(tmp_path, ITERS, "--pipeline.model.loss", "mle"), cwd=tmp_path)
+    run_dir = tmp_path / "mic" / "poro-nerfacto" / "run"
+    config = (run_dir / "config.yml").read_text()
+    assert re.search(r"^\s+loss: mle$", config, re.M), "config.yml must record the MLE loss"
+    out = run_dir / "eval.json"
+    run([str(BIN / "ns-eval"), "--load-config", str(run_dir / "config.yml"), "--output-path", str(out)], cwd=run_dir)
+    results = json.loads(out.read_text())["results"]
+    assert 5.0 < results["psnr"] < 60.0 and 0.0 <= results["ssim"] <= 1.0
+    renders = run_dir / "renders"
+    run(
+        [str(BIN / "ns-render"), "dataset", "--load-config", str(run_dir / "config.yml"), "--output-path",
+         str(renders), "--split", "test", "--rendered-output-names", "rgb"],
+        cwd=run_dir,
+    )  # fmt: skip
+    assert len(sorted(renders.glob("test/rgb/*"))) == 25
+
+
 def test_missing_data_folder_is_a_clear_error(tmp_path: Path):
     missing = tmp_path / "no_such_scene"
     cmd = train_cmd(tmp_path, 1, "--data", str(missing))
