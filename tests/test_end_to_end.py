@@ -66,13 +66,6 @@ def test_entry_point_registers_method():
     assert type(spec.config.pipeline.model).__name__ == "PoroNerfactoModelConfig"
 
 
-def test_import_prints_nothing():
-    code = "import poro_nerfstudio, poro_nerfstudio.rendering, poro_nerfstudio.encoding, poro_nerfstudio.losses"
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr
-    assert proc.stdout == "" and proc.stderr == ""
-
-
 def test_train_writes_weights_only_loadable_checkpoint(trained: Path):
     ckpts = sorted((trained / "nerfstudio_models").glob("step-*.ckpt"))
     assert [c.name for c in ckpts] == [f"step-{ITERS - 1:09d}.ckpt"]

@@ -14,10 +14,6 @@ Tolerances (reused below, each with its reason):
 from __future__ import annotations
 
 import math
-import os
-import pathlib
-import subprocess
-import sys
 
 import pytest
 import torch
@@ -532,19 +528,3 @@ def test_mle_makes_a_sharper_surface_than_mse():
         h_mse.append(e_mse)
         h_mle.append(e_mle)
     assert sum(h_mle) / 3 + math.log(2) < sum(h_mse) / 3, (h_mle, h_mse)
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# Tier 4: wiring
-
-
-def test_import_is_silent_and_light():
-    code = (
-        "import sys, poro_nerfstudio.losses; "
-        "assert 'nerfstudio' not in sys.modules and 'nerfacc' not in sys.modules, 'heavy import'"
-    )
-    root = pathlib.Path(__file__).resolve().parents[1]
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=root, env=env)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout == "" and out.stderr == ""

@@ -3,10 +3,6 @@
 from __future__ import annotations
 
 import math
-import os
-import pathlib
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -172,19 +168,3 @@ def test_rejects_bad_shape_and_dtype():
         spherical_harmonics(torch.zeros(4, 2), 3)
     with pytest.raises(TypeError, match="floating"):
         spherical_harmonics(torch.zeros(4, 3, dtype=torch.int64), 3)
-
-
-# --- tier 4: wiring -------------------------------------------------------------------------------------------------
-
-
-def test_import_is_silent_and_light():
-    code = (
-        "import sys, torch, poro_nerfstudio.spherical_harmonics; "
-        "assert 'nerfstudio' not in sys.modules and 'nerfacc' not in sys.modules, 'heavy import'; "
-        "assert not torch.cuda.is_initialized()"
-    )
-    root = pathlib.Path(__file__).resolve().parents[1]
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=root, env=env)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout == "" and out.stderr == ""

@@ -1,0 +1,32 @@
+"""Tier 4, wiring: importing the package and each of its math modules prints nothing and stays light.
+
+STYLE.md: importing the package prints nothing, touches no GPU and downloads nothing. The math modules must also
+not pull in nerfstudio or nerfacc (seconds of import time, and nerfstudio prints warnings of its own), so that the
+renderer, encoder, field, grid and losses can be used, tested and benchmarked without them.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+LIGHT_MODULES = ("poro_nerfstudio", "rendering", "encoding", "spherical_harmonics", "field", "occupancy", "losses")
+
+
+@pytest.mark.parametrize("module", LIGHT_MODULES)
+def test_import_is_silent_and_light(module: str):
+    name = module if module == "poro_nerfstudio" else f"poro_nerfstudio.{module}"
+    code = (
+        f"import sys, torch, {name}; "
+        "assert 'nerfstudio' not in sys.modules and 'nerfacc' not in sys.modules, 'heavy import'; "
+        "assert not torch.cuda.is_initialized(), 'touched the GPU'"
+    )
+    root = pathlib.Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=root, env=env)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout == "" and out.stderr == ""
