@@ -77,7 +77,6 @@ STUDIES: Dict[str, Study] = {
     "field": Study(
         variants=(
             ("default", ()),
-            ("8 levels", ((M + "num_levels", 8),)),
             ("12 levels", ((M + "num_levels", 12),)),
             ("table 2^15", ((M + "log2_hashmap_size", 15),)),
             ("table 2^19", ((M + "log2_hashmap_size", 19),)),
@@ -90,7 +89,7 @@ STUDIES: Dict[str, Study] = {
         points="120",
         unit="s",
         rays_per_batch=None,
-        eval_views=13,  # every other protocol view: 9 variants x 25 views would add 40 s per variant
+        eval_views=13,  # every other protocol view: 8 variants x 25 views would add 40 s per variant
         question="Which hash-grid and MLP sizes give the best test PSNR for a fixed training time?",
     ),
 }
