@@ -32,6 +32,13 @@ Usage::
     flock /tmp/poro_bench.lock .venv/bin/python benchmarks/scoreboard.py              # the full scoreboard
     ... scoreboard.py --scenes mic_200 --methods poro-nerfacto-mse nerfacto nerfacto-tuned \\
         --time-points 60,300,900 --method-time-points nerfacto=300,900 --method-eval-views nerfacto=3
+
+Per-scene settings take a ``SCENE:`` prefix, and ``--skip SCENE:METHOD`` leaves a pair out (the committed run)::
+
+    ... scoreboard.py --scenes lego_200 mic_200 lego_400 --time-points 60,120,300,600 \\
+        --method-time-points nerfacto=600,1800 mic_200:nerfacto=600 lego_400:nerfacto=300 \\
+        lego_400:poro-nerfacto-mse=120,300 --method-eval-views nerfacto=3 lego_400:nerfacto=1 \\
+        --skip lego_400:poro-nerfacto-mle
 """
 
 from __future__ import annotations
