@@ -14,10 +14,13 @@ grid, no early stop    ``early_stop_eps = 0``: every sample the grid keeps is ev
 uniform                ``skip_empty_space = False, early_stop_eps = 0``: every ``delta0`` step in the box
 =====================  ==============================================================================
 
+``warmup``, at equal training time: how often to update the occupancy grid. Before the field has carved out
+empty space the grid is dense, every step marches ~140 samples per ray, and the grid's next update is 16 steps away.
+
 ``field`` (issue #4), at equal **training time**: the hash grid's and the MLPs' sizes, one at a time around the
 defaults (16 levels, 2^17 rows per level, finest resolution 1024, MLP widths 64).
 
-Outputs under ``--out-dir`` (``benchmarks/results``), prefix = the study's name: ``.csv`` (the harness's rows plus
+Outputs under ``--out-dir`` (``benchmarks/results``), prefix = the study's name (``field_sizes`` for ``field``): ``.csv`` (the harness's rows plus
 ``variant``), ``.md`` (header facts; a quality table and a speed table) and ``_<scene>.png`` (test PSNR against
 training time and against iterations, one line per variant).
 
@@ -58,6 +61,8 @@ class Study:
     rays_per_batch: Optional[int]
     eval_views: int
     question: str
+    prefix: str = ""
+    """Output file prefix; empty: the study's name."""
 
 
 STUDIES: Dict[str, Study] = {
@@ -73,6 +78,19 @@ STUDIES: Dict[str, Study] = {
         rays_per_batch=1024,  # uniform sampling evaluates ~140 samples per ray with autograd: ~1 s per 1024 rays
         eval_views=25,  # uniform sampling renders a 200x200 view in about 10 s: one point, all 25 views
         question="Does empty-space skipping lose quality against uniform sampling at the same iterations?",
+    ),
+    "warmup": Study(
+        variants=(
+            ("grid update every 16 steps (default)", ()),
+            ("every 4 steps", ((M + "occ_update_every", 4),)),
+        ),
+        scene="lego_200",
+        points="30,60,120",
+        unit="s",
+        rays_per_batch=None,
+        eval_views=13,
+        question="The first minute trains at a third of the steady rate while the grid is still dense: does updating "
+        "the grid more often shorten it?",
     ),
     "field": Study(
         variants=(
@@ -91,6 +109,7 @@ STUDIES: Dict[str, Study] = {
         rays_per_batch=None,
         eval_views=13,  # every other protocol view: 8 variants x 25 views would add 40 s per variant
         question="Which hash-grid and MLP sizes give the best test PSNR for a fixed training time?",
+        prefix="field_sizes",  # results/field.md is bench_field.py's
     ),
 }
 
@@ -186,11 +205,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     labelled = specs_for(study, args)
     facts = harness.machine_facts()
     t0 = time.perf_counter()
-    csv_path = args.out_dir / f"{args.study}.csv"
+    prefix = study.prefix or args.study
+    csv_path = args.out_dir / f"{prefix}.csv"
     results = harness.run_many([spec for _, spec in labelled], args.runs_dir, csv_path)
     rows = labelled_rows(results, labelled)
     harness.write_csv(csv_path, rows)  # the variant label is not a harness column: the CSV has it in "notes"
-    written = write_report(args.study, study, labelled, rows, results, args.out_dir, facts)
+    written = write_report(prefix, study, labelled, rows, results, args.out_dir, facts)
     return harness.print_summary(results, [csv_path, *written], time.perf_counter() - t0)
 
 
