@@ -98,16 +98,14 @@ STUDIES: Dict[str, Study] = {
             ("12 levels", ((M + "num_levels", 12),)),
             ("table 2^15", ((M + "log2_hashmap_size", 15),)),
             ("table 2^19", ((M + "log2_hashmap_size", 19),)),
-            ("max_res 512", ((M + "max_res", 512),)),
             ("max_res 2048", ((M + "max_res", 2048),)),
             ("MLP widths 32", ((M + "hidden_dim", 32), (M + "hidden_dim_color", 32))),
-            ("MLP widths 128", ((M + "hidden_dim", 128), (M + "hidden_dim_color", 128))),
         ),
         scene="lego_200",
         points="120",
         unit="s",
         rays_per_batch=None,
-        eval_views=13,  # every other protocol view: 8 variants x 25 views would add 40 s per variant
+        eval_views=13,  # every other protocol view: 25 views would add 20 s per variant
         question="Which hash-grid and MLP sizes give the best test PSNR for a fixed training time?",
         prefix="field_sizes",  # results/field.md is bench_field.py's
     ),
