@@ -92,6 +92,19 @@ STUDIES: Dict[str, Study] = {
         question="The first minute trains at a third of the steady rate while the grid is still dense: does updating "
         "the grid more often shorten it?",
     ),
+    "widths": Study(
+        variants=(
+            ("default", ()),
+            ("MLP widths 32", ((M + "hidden_dim", 32), (M + "hidden_dim_color", 32))),
+        ),
+        scene="lego_200",
+        points="120,300",
+        unit="s",
+        rays_per_batch=None,
+        eval_views=13,
+        question="The field study's most promising change, at a longer budget: MLP widths 32 against 64. Same runs as "
+        "the field study's (same settings), extended.",
+    ),
     "field": Study(
         variants=(
             ("default", ()),
