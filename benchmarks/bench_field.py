@@ -36,6 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import torch  # noqa: E402
 
+import bench_encoding  # noqa: E402
 import harness  # noqa: E402
 
 BOX = 1.5  # the Blender scene box, [-1.5, 1.5]^3
@@ -101,33 +102,6 @@ def field_step(impl: str, cfg: Dict[str, int], n: int) -> Callable[[], None]:
     return step
 
 
-def encoder_step(impl: str, cfg: Dict[str, int], n: int) -> Callable[[], None]:
-    """A closure running one training iteration of the encoder alone on ``n`` fixed random points in [0, 1]^3."""
-    g = torch.Generator().manual_seed(0)
-    x = torch.rand(n, 3, generator=g)
-    if impl == "ours":
-        from poro_nerfstudio.encoding import HashGridEncoding
-
-        enc = HashGridEncoding(num_levels=cfg["num_levels"], features_per_level=cfg["features_per_level"],
-                               log2_hashmap_size=cfg["log2_hashmap_size"], min_res=cfg["min_res"],
-                               max_res=cfg["max_res"])  # fmt: skip
-    else:
-        from nerfstudio.field_components.encodings import HashEncoding
-
-        enc = HashEncoding(num_levels=cfg["num_levels"], min_res=cfg["min_res"], max_res=cfg["max_res"],
-                           log2_hashmap_size=cfg["log2_hashmap_size"], features_per_level=cfg["features_per_level"],
-                           implementation="torch")  # fmt: skip
-    cot = torch.randn(n, enc.get_out_dim(), generator=g)
-    opt = torch.optim.Adam(enc.parameters(), lr=LR, eps=EPS)
-
-    def step() -> None:
-        opt.zero_grad(set_to_none=True)
-        (enc(x) * cot).sum().backward()
-        opt.step()
-
-    return step
-
-
 def side_by_side(make: Callable, cfg: Dict[str, int], n: int, repeats: int) -> Dict[str, float]:
     """Median seconds of one iteration, ours and nerfstudio's interleaved, after one warm-up each."""
     steps = {impl: make(impl, cfg, n) for impl in ("ours", "nerfstudio")}
@@ -153,10 +127,16 @@ def main() -> int:
     facts = harness.machine_facts()
     sizes = SIZES[:1] if args.quick else SIZES
     body = []
-    for what, make in (("field", field_step), ("encoder", encoder_step)):
+    enc_cfg = bench_encoding.Config(cfg["num_levels"], cfg["log2_hashmap_size"], cfg["max_res"], cfg["min_res"],
+                                    cfg["features_per_level"])  # fmt: skip
+    for what in ("field", "encoder"):
         for n in sizes:
             repeats = 1 if args.quick else (1 if n >= 1_000_000 else args.repeats)
-            t = side_by_side(make, cfg, n, repeats)
+            if what == "field":
+                t = side_by_side(field_step, cfg, n, repeats)
+            else:  # bench_encoding's runner: the same iteration, points in [0, 1]^3, one warm-up, interleaved
+                t = {impl: r["full_ms"] / 1e3 for impl, r in bench_encoding.side_by_side(enc_cfg, n, repeats).items()
+                     if impl != "rows"}  # fmt: skip
             print(f"{what} n={n}: ours {t['ours'] * 1e3:.0f} ms, nerfstudio {t['nerfstudio'] * 1e3:.0f} ms", flush=True)
             for impl in ("ours", "nerfstudio"):
                 speedup = f"**{t['nerfstudio'] / t['ours']:.1f}x**" if impl == "ours" else "1"

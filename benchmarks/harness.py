@@ -957,29 +957,42 @@ def specs_from_args(args: argparse.Namespace, methods: Sequence[str], default_sc
                     rays_per_batch=args.rays_per_batch, seed=args.seed, device=args.device)
             for m in methods
         ]  # fmt: skip
-    names = args.scenes or list(default_scenes)
-    scenes = [Path(n) if Path(n).is_dir() else args.data_root / n for n in names]
-    for s in scenes:
-        if not (s / "transforms_train.json").is_file():
-            raise SystemExit(f"scene {s} is not a Blender scene folder (no transforms_train.json); "
-                             "pass scene folders, or names under --data-root.")
+    scenes = [resolve_scene(n, args.data_root) for n in (args.scenes or list(default_scenes))]
     points = {("", m): p for m, p in default_method_points.items()}
     points.update(parse_method_map(args.method_time_points, str, "--method-time-points"))
     views = {("", m): v for m, v in default_method_views.items()}
     views.update(parse_method_map(args.method_eval_views, int, "--method-eval-views"))
-    skip = set(getattr(args, "skip", None) or [])
+    skip = set()
+    for item in args.skip:
+        scene, _, method = item.rpartition(":")
+        if not scene or method not in METHODS:
+            raise SystemExit(f"--skip takes SCENE:METHOD with METHOD in {METHODS}; got {item!r}.")
+        skip.add((scene, method))
     scene_names = {s.resolve().name for s in scenes}
-    for key in [k for k in (*points, *views) if k[0]] + [tuple(x.rpartition(":")[::2]) for x in skip]:
-        if key[0] not in scene_names:
-            raise SystemExit(f"scene {key[0]!r} in a per-scene setting is not one of the scenes {sorted(scene_names)}.")
-    return [
-        RunSpec(scene=s, method=m, points=parse_points(per_scene(points, s.resolve().name, m, args.time_points)),
-                unit=args.unit, eval_views=per_scene(views, s.resolve().name, m, args.eval_views),
-                rays_per_batch=args.rays_per_batch, seed=args.seed, device=args.device)
-        for s in scenes
-        for m in methods
-        if f"{s.resolve().name}:{m}" not in skip
-    ]  # fmt: skip
+    for scene, _ in [k for k in (*points, *views) if k[0]] + list(skip):
+        if scene not in scene_names:
+            raise SystemExit(f"scene {scene!r} in a per-scene setting is not one of the scenes {sorted(scene_names)}.")
+    specs = []
+    for s in scenes:
+        name = s.resolve().name
+        specs += [
+            RunSpec(scene=s, method=m, points=parse_points(per_scene(points, name, m, args.time_points)),
+                    unit=args.unit, eval_views=per_scene(views, name, m, args.eval_views),
+                    rays_per_batch=args.rays_per_batch, seed=args.seed, device=args.device)
+            for m in methods
+            if (name, m) not in skip
+        ]  # fmt: skip
+    return specs
+
+
+def resolve_scene(name: str, data_root: Path) -> Path:
+    """A scene folder given as a path or as a name under ``data_root``; exits with the fix if it is not a Blender
+    scene (no ``transforms_train.json``)."""
+    scene = Path(name) if Path(name).is_dir() else Path(data_root) / name
+    if not (scene / "transforms_train.json").is_file():
+        raise SystemExit(f"scene {scene} is not a Blender scene folder (no transforms_train.json); "
+                         "pass scene folders, or names under --data-root.")
+    return scene
 
 
 def results_table(rows: Sequence[Dict[str, Any]]) -> str:

@@ -65,6 +65,16 @@ class Study:
     """Output file prefix; empty: the study's name."""
 
 
+FIELD_VARIANTS: Tuple[Tuple[str, Tuple[Tuple[str, Any], ...]], ...] = (
+    ("default", ()),
+    ("12 levels", ((M + "num_levels", 12),)),
+    ("table 2^15", ((M + "log2_hashmap_size", 15),)),
+    ("table 2^19", ((M + "log2_hashmap_size", 19),)),
+    ("max_res 2048", ((M + "max_res", 2048),)),
+    ("MLP widths 32", ((M + "hidden_dim", 32), (M + "hidden_dim_color", 32))),
+)
+"""The field study's variants; the widths study takes two of them, so that it extends the same runs."""
+
 STUDIES: Dict[str, Study] = {
     "skipping": Study(
         variants=(
@@ -93,10 +103,7 @@ STUDIES: Dict[str, Study] = {
         "the grid more often shorten it?",
     ),
     "widths": Study(
-        variants=(
-            ("default", ()),
-            ("MLP widths 32", ((M + "hidden_dim", 32), (M + "hidden_dim_color", 32))),
-        ),
+        variants=tuple(v for v in FIELD_VARIANTS if v[0] in ("default", "MLP widths 32")),
         scene="lego_200",
         points="120,300",
         unit="s",
@@ -106,14 +113,7 @@ STUDIES: Dict[str, Study] = {
         "the field study's (same settings), extended.",
     ),
     "field": Study(
-        variants=(
-            ("default", ()),
-            ("12 levels", ((M + "num_levels", 12),)),
-            ("table 2^15", ((M + "log2_hashmap_size", 15),)),
-            ("table 2^19", ((M + "log2_hashmap_size", 19),)),
-            ("max_res 2048", ((M + "max_res", 2048),)),
-            ("MLP widths 32", ((M + "hidden_dim", 32), (M + "hidden_dim_color", 32))),
-        ),
+        variants=FIELD_VARIANTS,
         scene="lego_200",
         points="120",
         unit="s",
@@ -127,9 +127,7 @@ STUDIES: Dict[str, Study] = {
 
 def specs_for(study: Study, args: argparse.Namespace) -> List[Tuple[str, harness.RunSpec]]:
     """(label, RunSpec) per variant."""
-    scene = Path(args.scene) if Path(args.scene).is_dir() else args.data_root / args.scene
-    if not (scene / "transforms_train.json").is_file():
-        raise SystemExit(f"scene {scene} is not a Blender scene folder (no transforms_train.json).")
+    scene = harness.resolve_scene(args.scene, args.data_root)
     rays = args.rays_per_batch if args.rays_per_batch is not None else study.rays_per_batch
     return [
         (label, harness.RunSpec(scene=scene, method=METHOD, points=harness.parse_points(args.points), unit=study.unit,

@@ -98,7 +98,8 @@ class PoroNerfactoModelConfig(ModelConfig):
     # -- skipping
     skip_empty_space: bool = True
     """March only through occupied cells of the occupancy grid. False: uniform sampling, every ``delta0`` step between
-    the ray's bounds (the grid is neither read nor updated); for comparisons, about 10x slower on Blender scenes."""
+    the ray's bounds (the grid is neither read nor updated); for comparisons: on lego_200 it evaluates 19x more
+    samples per ray and renders 13x slower (benchmarks/results/skipping.md)."""
     grid_resolution: int = 64
     """Occupancy grid cells per side and level. 64 (not nerfacc's 128): a warm-up update evaluates every cell, which
     costs 8x more at 128^3 on a CPU; at 64 a cell is about 4.6 delta0 wide on the Blender box."""

@@ -7,6 +7,7 @@ Also two worked examples of the report arithmetic (the scoreboard's crossing tim
 
 from __future__ import annotations
 
+import argparse
 import importlib.util
 import math
 import sys
@@ -109,7 +110,7 @@ def test_per_scene_points_views_and_skips(tmp_path: Path):
     for name in ("lego_200", "lego_400"):
         (tmp_path / name).mkdir()
         (tmp_path / name / "transforms_train.json").write_text("{}")
-    parser = __import__("argparse").ArgumentParser()
+    parser = argparse.ArgumentParser()
     harness.add_common_arguments(parser, default_points="60,600", methods_help="")
     args = parser.parse_args([
         "--data-root", str(tmp_path), "--scenes", "lego_200", "lego_400",
