@@ -67,6 +67,7 @@ import argparse
 import contextlib
 import copy
 import csv
+import dataclasses
 import datetime
 import gc
 import hashlib
@@ -525,6 +526,13 @@ def _load_checkpoint(trainer: Any, path: Path) -> None:
     trainer.grad_scaler.load_state_dict(loaded["scalers"])
 
 
+def model_settings(config: Any) -> Dict[str, str]:
+    """Every field of ``config.pipeline.model`` as text: a run records them when it starts, and a resume that finds
+    others (a default changed since, which the run id cannot see) stops instead of mixing two models in one run."""
+    model = config.pipeline.model
+    return {f.name: repr(getattr(model, f.name)) for f in dataclasses.fields(model) if f.name != "_target"}
+
+
 def run(spec: RunSpec, runs_dir: Path, on_row: Optional[Callable[[Dict[str, Any]], None]] = None) -> Dict[str, Any]:
     """Train and evaluate ``spec`` up to its last point, resuming or skipping as the module doc says.
 
@@ -542,6 +550,26 @@ def run(spec: RunSpec, runs_dir: Path, on_row: Optional[Callable[[Dict[str, Any]
     else:
         state = {"run_id": spec.run_id, "fingerprint": spec.fingerprint(), "steps_done": 0, "train_time_s": 0.0,
                  "rows": [], "checkpoint": None, "resumes": 0}  # fmt: skip
+    scene = protocol_scene(spec.scene, Path(runs_dir) / "scenes")
+    config = build_config(
+        spec.method, scene, run_dir / "nerfstudio", device=spec.device, rays_per_batch=spec.rays_per_batch,
+        seed=spec.seed,
+    )  # fmt: skip
+    for dotted, value in spec.overrides:
+        set_dotted(config, dotted, value)
+    settings = model_settings(config)
+    if "model_settings" not in state:  # a new run, or one from before the harness recorded them: these are its settings
+        state["model_settings"] = settings
+        if state_path.is_file():  # recorded now, so that a later change of defaults is caught even if it never resumes
+            write_json(state_path, state)
+    elif state["model_settings"] != settings:
+        changed = sorted(k for k in set(settings) | set(state["model_settings"])
+                         if settings.get(k) != state["model_settings"].get(k))  # fmt: skip
+        raise RuntimeError(
+            f"{run_dir} was trained with other model settings than {spec.method}'s now (the defaults changed?): "
+            + ", ".join(f"{k}: {state['model_settings'].get(k)} then, {settings.get(k)} now" for k in changed)
+            + f". Delete {run_dir} to retrain it, or pin the old values with overrides (a new run id)."
+        )
     commits = {r.get("commit") for r in state["rows"]} - {current_commit()}
     if commits:
         log(f"{spec.run_id}: rows from commit(s) {sorted(map(str, commits))}, now {current_commit()}; the CSV's "
@@ -557,13 +585,6 @@ def run(spec: RunSpec, runs_dir: Path, on_row: Optional[Callable[[Dict[str, Any]
         state["status"] = "skipped"
         return state
 
-    scene = protocol_scene(spec.scene, Path(runs_dir) / "scenes")
-    config = build_config(
-        spec.method, scene, run_dir / "nerfstudio", device=spec.device, rays_per_batch=spec.rays_per_batch,
-        seed=spec.seed,
-    )  # fmt: skip
-    for dotted, value in spec.overrides:
-        set_dotted(config, dotted, value)
     _seed_everything(spec.seed + state["resumes"])
     stub = lpips_stubbed() if spec.method in NERFACTO_METHODS else contextlib.nullcontext()
     with stub:

@@ -1,6 +1,6 @@
 """Variants: poro-nerfacto with one setting changed at a time, trained side by side through :mod:`harness`.
 
-Each *study* is a list of variants (a label and config overrides) of ``poro-nerfacto-mse`` on one scene, trained to
+Each *study* is a list of variants (a label and config overrides) of ``poro-nerfacto-mse`` on its scenes, trained to
 the same points and evaluated on the same protocol views (every 8th test view, white background):
 
 ``skipping`` (issue #5), at equal **iterations** (``--unit steps``): what empty-space skipping costs in quality and
@@ -28,7 +28,7 @@ Usage::
 
     flock /tmp/poro_bench.lock .venv/bin/python benchmarks/variants.py skipping
     flock /tmp/poro_bench.lock .venv/bin/python benchmarks/variants.py field
-    ... variants.py field --scene mic_200 --points 60,120     # another scene or budget
+    ... variants.py field --scenes mic_200 --points 60,120     # other scenes or budgets
 """
 
 from __future__ import annotations
@@ -55,7 +55,8 @@ class Study:
 
     variants: Tuple[Tuple[str, Tuple[Tuple[str, Any], ...]], ...]
     """(label, overrides) pairs; the first is the reference the others are compared with."""
-    scene: str
+    scenes: Tuple[str, ...]
+    """Scenes, each trained with every variant; the report has one table per scene."""
     points: str
     unit: str
     rays_per_batch: Optional[int]
@@ -73,7 +74,7 @@ FIELD_VARIANTS: Tuple[Tuple[str, Tuple[Tuple[str, Any], ...]], ...] = (
     ("max_res 2048", ((M + "max_res", 2048),)),
     ("MLP widths 32", ((M + "hidden_dim", 32), (M + "hidden_dim_color", 32))),
 )
-"""The field study's variants; the widths study takes two of them, so that it extends the same runs."""
+"""The field study's variants; the widths study extends its widths-32 runs."""
 
 STUDIES: Dict[str, Study] = {
     "skipping": Study(
@@ -82,7 +83,7 @@ STUDIES: Dict[str, Study] = {
             ("grid, no early stop", ((M + "early_stop_eps", 0.0),)),
             ("uniform", ((M + "skip_empty_space", False), (M + "early_stop_eps", 0.0))),
         ),
-        scene="lego_200",
+        scenes=("lego_200",),
         points="500",
         unit="steps",
         rays_per_batch=1024,  # uniform sampling evaluates ~140 samples per ray with autograd: ~1 s per 1024 rays
@@ -94,7 +95,7 @@ STUDIES: Dict[str, Study] = {
             ("grid update every 16 steps (default)", ()),
             ("every 4 steps", ((M + "occ_update_every", 4),)),
         ),
-        scene="lego_200",
+        scenes=("lego_200",),
         points="30,60,120",
         unit="s",
         rays_per_batch=None,
@@ -103,18 +104,21 @@ STUDIES: Dict[str, Study] = {
         "the grid more often shorten it?",
     ),
     "widths": Study(
-        variants=tuple(v for v in FIELD_VARIANTS if v[0] in ("default", "MLP widths 32")),
-        scene="lego_200",
-        points="120,300",
+        variants=(
+            ("MLP widths 64", ((M + "hidden_dim", 64), (M + "hidden_dim_color", 64))),
+            *(v for v in FIELD_VARIANTS if v[0] == "MLP widths 32"),
+        ),  # both pinned, so that the study means the same whichever width is the default
+        scenes=("lego_200", "mic_200"),
+        points="120,300,600",
         unit="s",
         rays_per_batch=None,
         eval_views=13,
-        question="The field study's most promising change, at a longer budget: MLP widths 32 against 64. Same runs as "
-        "the field study's (same settings), extended.",
+        question="The field study's most promising change, at the scoreboard's budget and on a second scene: MLP widths "
+        "32 against 64, everything else at the defaults. The widths-32 run on lego_200 is the field study's, extended.",
     ),
     "field": Study(
         variants=FIELD_VARIANTS,
-        scene="lego_200",
+        scenes=("lego_200",),
         points="120",
         unit="s",
         rays_per_batch=None,
@@ -126,13 +130,14 @@ STUDIES: Dict[str, Study] = {
 
 
 def specs_for(study: Study, args: argparse.Namespace) -> List[Tuple[str, harness.RunSpec]]:
-    """(label, RunSpec) per variant."""
-    scene = harness.resolve_scene(args.scene, args.data_root)
+    """(label, RunSpec) per scene and variant, scene by scene."""
     rays = args.rays_per_batch if args.rays_per_batch is not None else study.rays_per_batch
     return [
-        (label, harness.RunSpec(scene=scene, method=METHOD, points=harness.parse_points(args.points), unit=study.unit,
+        (label, harness.RunSpec(scene=harness.resolve_scene(scene, args.data_root), method=METHOD,
+                                points=harness.parse_points(args.points), unit=study.unit,
                                 eval_views=args.eval_views or study.eval_views, rays_per_batch=rays, seed=args.seed,
                                 device=args.device, overrides=overrides))
+        for scene in args.scenes
         for label, overrides in study.variants
     ]  # fmt: skip
 
@@ -147,7 +152,8 @@ def labelled_rows(results: harness.Results, labelled: Sequence[Tuple[str, harnes
 
 
 def quality_and_speed(rows: Sequence[Dict[str, Any]], labels: Sequence[str]) -> Tuple[str, str]:
-    """The two Markdown tables: quality at every point (with the difference to the first variant), and speed."""
+    """The two Markdown tables of one scene's rows: quality at every point (with the difference to the first
+    variant at the same point), and speed."""
     ref = {float(r["point"]): r for r in rows if r["variant"] == labels[0]}
     quality, speed = [], []
     for label in labels:
@@ -170,34 +176,43 @@ def quality_and_speed(rows: Sequence[Dict[str, Any]], labels: Sequence[str]) -> 
 
 def write_report(name: str, study: Study, labelled, rows, results: harness.Results, out_dir: Path,
                  facts: Dict[str, str]) -> List[Path]:  # fmt: skip
-    labels = [label for label, _ in labelled]
-    scene = labelled[0][1].scene_name
+    """``<name>.md`` with a quality and a speed table per scene, and ``<name>_<scene>.png`` per scene."""
+    labels = list(dict.fromkeys(label for label, _ in labelled))
+    scenes = list(dict.fromkeys(spec.scene_name for _, spec in labelled))
+    first = [spec for label, spec in labelled if label == labels[0]]
     settings = "; ".join(f"{label}: " + (", ".join(f"{k.removeprefix(M)}={v}" for k, v in spec.overrides) or "defaults")
-                         for label, spec in labelled)  # fmt: skip
-    notes = harness.protocol_notes([spec for _, spec in labelled][:1]) + [f"variants: {settings}"]
-    md = [harness.markdown_header(f"Variants of poro-nerfacto: {name} study on {scene}", facts, notes)]
+                         for label, spec in labelled[: len(labels)])  # fmt: skip
+    notes = harness.protocol_notes(first[:1]) + [f"variants: {settings}"]
+    md = [harness.markdown_header(f"Variants of poro-nerfacto: {name} study on {', '.join(scenes)}", facts, notes)]
     md.append(f"\n{study.question}\n")
     md.append(harness.problems_markdown(results))
-    q, s = quality_and_speed(rows, labels)
-    md.append("\n## Quality (every evaluated point; PSNR - first: against the first variant at the same point)\n" + q)
-    md.append("\n## Speed (evaluated samples: after skipping and early termination; useful: weight above 1e-4)\n" + s)
+    written = []
+    for scene in scenes:
+        scene_rows = [r for r in rows if r["scene"] == scene]
+        q, s = quality_and_speed(scene_rows, labels)
+        md.append(f"\n## {scene}: quality (every evaluated point; PSNR - first: against the first variant at the same "
+                  f"point)\n" + q)
+        md.append(f"\n## {scene}: speed (evaluated samples: after skipping and early termination; useful: weight above "
+                  f"1e-4)\n" + s)
+        series = lambda key: {label: [(float(r[key]), r["psnr"]) for r in scene_rows if r["variant"] == label]  # noqa: E731
+                              for label in labels}  # fmt: skip
+        png = out_dir / f"{name}_{scene}.png"
+        harness.plot_panels(png, f"{name} study on {scene}: test PSNR\n{facts['machine']}; torch {facts['torch']}; "
+                                 f"commit {facts['commit']}",
+                            [{"title": "against training time", "ylabel": "PSNR (dB)", "series": series("train_time_s")},
+                             {"title": "against iterations", "ylabel": "PSNR (dB)", "series": series("step"),
+                              "xlabel": "iterations"}])  # fmt: skip
+        written.append(png)
     path = out_dir / f"{name}.md"
     harness.write_text(path, "".join(md))
-    series = lambda key: {label: [(float(r[key]), r["psnr"]) for r in rows if r["variant"] == label]  # noqa: E731
-                          for label in labels}  # fmt: skip
-    png = out_dir / f"{name}_{scene}.png"
-    harness.plot_panels(png, f"{name} study on {scene}: test PSNR\n{facts['machine']}; torch {facts['torch']}; "
-                             f"commit {facts['commit']}",
-                        [{"title": "against training time", "ylabel": "PSNR (dB)", "series": series("train_time_s")},
-                         {"title": "against iterations", "ylabel": "PSNR (dB)", "series": series("step"),
-                          "xlabel": "iterations"}])  # fmt: skip
-    return [path, png]
+    return [path, *written]
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("study", choices=sorted(STUDIES))
-    parser.add_argument("--scene", default=None, help="scene name under --data-root, or a folder (default: the study's)")
+    parser.add_argument("--scenes", nargs="+", default=None,
+                        help="scene names under --data-root, or folders (default: the study's)")
     parser.add_argument("--points", default=None, help="comma-separated points (default: the study's)")
     parser.add_argument("--data-root", type=Path, default=harness.DEFAULT_DATA_ROOT)
     parser.add_argument("--eval-views", type=int, default=None, help="protocol views (default: the study's)")
@@ -208,7 +223,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--out-dir", type=Path, default=harness.DEFAULT_RESULTS_DIR)
     args = parser.parse_args(argv)
     study = STUDIES[args.study]
-    args.scene = args.scene or study.scene
+    args.scenes = args.scenes or list(study.scenes)
     args.points = args.points or study.points
     harness.quiet_warnings()
     labelled = specs_for(study, args)

@@ -74,16 +74,37 @@ def test_harness_trains_resumes_and_skips(tmp_path: Path, monkeypatch: pytest.Mo
     run_dir = runs / spec(ITERS).run_id
     assert [p.name for p in run_dir.glob("*.ckpt")] == [f"step-{ITERS[-1]:09d}.ckpt"]  # only the last point's
 
-    # 3) the same request again: finished, so nothing is built or trained, and the CSV is unchanged.
-    def must_not_build(*args, **kwargs):
-        raise AssertionError("a finished run must be skipped without building a trainer")
+    # 3) the same request again: finished, so no trainer is set up, nothing is trained, and the CSV is unchanged.
+    build_config = harness.build_config
+
+    def config_without_setup(*args, **kwargs):
+        config = build_config(*args, **kwargs)
+
+        def must_not_set_up(*a, **k):
+            raise AssertionError("a finished run must be skipped without setting up a trainer")
+
+        config.setup = must_not_set_up
+        return config
 
     before = csv_path.read_text()
-    monkeypatch.setattr(harness, "build_config", must_not_build)
+    monkeypatch.setattr(harness, "build_config", config_without_setup)
     again = harness.run_many([spec(ITERS)], runs, csv_path, keep_going=False)
     assert again.errors == {} and again.rows == second.rows
     assert csv_path.read_text() == before
     assert harness.run(spec(ITERS), runs)["status"] == "skipped"
+
+    # 4) a default of the model changes (the run id cannot see it): the finished run is not reported as if it
+    # had the new settings, and resuming it to a later point does not mix two models; both stop, naming the field.
+    def new_default(*args, **kwargs):
+        config = config_without_setup(*args, **kwargs)
+        config.pipeline.model.hidden_dim_color = 48
+        return config
+
+    monkeypatch.setattr(harness, "build_config", new_default)
+    for points in (ITERS, (*ITERS, ITERS[-1] + 3)):
+        with pytest.raises(RuntimeError, match=r"hidden_dim_color: 64 then, 48 now.*Delete"):
+            harness.run(spec(points), runs)
+    assert csv_path.read_text() == before
 
 
 def test_protocol_views_are_every_8th_of_200():
