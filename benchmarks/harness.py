@@ -46,8 +46,11 @@ interrupted run resumes from its last point's checkpoint (the training time sinc
 asking for later points extends a finished run. A point earlier than the run's progress cannot be evaluated any more
 and is reported as not evaluated. Settings that change results (method, scene, rays, seed, device, views, unit,
 overrides) are hashed into the run folder's name, so a changed setting starts a new run instead of resuming a
-different one. The code is not: each row records the commit it was evaluated at, and a run whose rows come from
-another commit is reused with a warning (delete its folder to retrain).
+different one. The model's defaults are not in the name, but each run records every model setting when it starts
+(``model_settings`` in ``state.json``): a run whose settings differ from the method's now, because a default changed,
+stops with the fields named, whether it would be resumed or only reported. The code is not checked: each row records
+the commit it was evaluated at, and a run whose rows come from another commit is reused with a warning (delete its
+folder to retrain).
 
 Where it breaks: the clock measures wall time on a machine other processes may share; wrap every timing run in
 ``flock /tmp/poro_bench.lock``. A resumed run re-seeds its random state, so it is not bit-identical to an
