@@ -20,6 +20,9 @@ empty space the grid is dense, every step marches ~140 samples per ray, and the 
 ``field`` (issue #4), at equal **training time**: the hash grid's and the MLPs' sizes, one at a time around the
 defaults (16 levels, 2^17 rows per level, finest resolution 1024, MLP widths 64).
 
+``widths``, at equal training time on lego_200 and mic_200 to 600 s: the field study's best change (MLP widths 32)
+against 64, both pinned by overrides so that the study does not change meaning when a default does.
+
 Outputs under ``--out-dir`` (``benchmarks/results``), prefix = the study's name (``field_sizes`` for ``field``): ``.csv`` (the harness's rows plus
 ``variant``), ``.md`` (header facts; a quality table and a speed table) and ``_<scene>.png`` (test PSNR against
 training time and against iterations, one line per variant).

@@ -84,7 +84,9 @@ class PoroNerfactoModelConfig(ModelConfig):
     max_res: int = 1024
     """Finest grid resolution. Bounded 200-400 px scenes need no more than about 2x the image size."""
     hidden_dim: int = 64
-    """Width of the rho MLP's hidden layer."""
+    """Width of the rho MLP's hidden layer. 64 and ``hidden_dim_color`` 64, measured against 32 and 32 at equal training
+    time (``benchmarks/variants.py widths``): 32 is ahead at 2-5 minutes on lego_200, behind by 0.3-0.6 dB at 5-10
+    minutes on mic_200, level at 10 minutes on lego_200."""
     geo_feat_dim: int = 15
     """Features passed from the rho MLP to the colour head."""
     num_layers_color: int = 2
