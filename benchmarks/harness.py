@@ -951,7 +951,9 @@ def add_common_arguments(parser: argparse.ArgumentParser, default_points: str, m
     parser.add_argument("--data-root", type=Path, default=DEFAULT_DATA_ROOT, help="folder holding the scenes")
     if methods_help is not None:
         parser.add_argument("--methods", nargs="+", default=None, choices=METHODS, help=methods_help)
-    parser.add_argument("--time-points", default=default_points, help="comma-separated training seconds")
+    parser.add_argument("--time-points", default=default_points,
+                        help="comma-separated training seconds, for every method without its own default or "
+                             "--method-time-points (the scoreboard's nerfacto methods default to 300,900,1800)")
     parser.add_argument("--method-time-points", nargs="*", default=[], metavar="[SCENE:]METHOD=T1,T2",
                         help="per-method (and per-scene) time points, e.g. nerfacto=600,1800 lego_400:nerfacto=300")
     parser.add_argument("--eval-views", type=int, default=PROTOCOL_VIEWS, help="protocol views per evaluation")
