@@ -95,7 +95,8 @@ STUDIES: Dict[str, Study] = {
     ),
     "warmup": Study(
         variants=(
-            ("grid update every 16 steps (default)", ()),
+            ("grid update every 16 steps (default)", ((M + "occ_update_every", 16),)),  # pinned: not the field
+            # study's default run, which is past the first minute's points
             ("every 4 steps", ((M + "occ_update_every", 4),)),
         ),
         scenes=("lego_200",),
