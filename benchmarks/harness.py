@@ -176,10 +176,17 @@ def write_csv(path: Path, rows: Sequence[Dict[str, Any]]) -> None:
     write_text(path, buf.getvalue())
 
 
+TEXT_FIELDS = frozenset({"run_id", "scene", "resolution", "method", "unit", "eval_views", "per_view_psnr", "device",
+                         "commit", "notes"})  # fmt: skip
+"""CSV columns read back as text even when they look like numbers (a commit such as ``9960937``)."""
+
+
 def read_csv(path: Path) -> List[Dict[str, Any]]:
-    """Read a CSV written by :func:`write_csv`; numeric fields come back as floats, empty fields as None."""
+    """Read a CSV written by :func:`write_csv`: empty fields come back as None, :data:`TEXT_FIELDS` as text, the
+    others as floats (text where they are not numbers)."""
     with open(path, newline="") as f:
-        return [{k: parse_value(v) for k, v in row.items()} for row in csv.DictReader(f)]
+        return [{k: (v or None) if k in TEXT_FIELDS else parse_value(v) for k, v in row.items()}
+                for row in csv.DictReader(f)]  # fmt: skip
 
 
 def format_value(v: Any) -> str:
@@ -689,12 +696,34 @@ class Results:
     """Requested points a run could not be evaluated at (it was already past them): run_id -> points."""
 
 
+def baseline_rows_from_csv(path: Path) -> Dict[str, List[Dict[str, Any]]]:
+    """The nerfacto and nerfacto-tuned rows of a CSV written by :func:`write_csv`, by run id (for :func:`run_many`)."""
+    if not Path(path).is_file():
+        raise SystemExit(f"--baseline-rows {path}: no such file; pass a CSV the harness wrote (for instance the "
+                         "committed benchmarks/results/scoreboard.csv), or leave the flag out to train the baselines.")
+    out: Dict[str, List[Dict[str, Any]]] = {}
+    for row in read_csv(path):
+        if row.get("method") in NERFACTO_METHODS:
+            out.setdefault(str(row["run_id"]), []).append(row)
+    return out
+
+
 def run_many(
-    specs: Sequence[RunSpec], runs_dir: Path, csv_path: Optional[Path] = None, keep_going: bool = True
-) -> Results:
+    specs: Sequence[RunSpec], runs_dir: Path, csv_path: Optional[Path] = None, keep_going: bool = True,
+    baseline_rows: Optional[Dict[str, List[Dict[str, Any]]]] = None,
+) -> Results:  # fmt: skip
     """Run ``specs`` in order; rewrite ``csv_path`` (atomically) with every spec's rows after each new row.
 
     With ``keep_going`` a failing run is logged, recorded in ``errors``, and the others still run.
+
+    ``baseline_rows`` (:func:`baseline_rows_from_csv`): rows of nerfacto and nerfacto-tuned runs measured earlier,
+    perhaps on another checkout, by run id. A baseline spec with no folder under ``runs_dir`` whose run id has a row
+    at every one of its points is reported from them instead of being trained (hours of CPU for stock nerfacto);
+    each row keeps the commit it was measured at. The run id covers the scene's path, the method, views, rays per
+    batch, seed, device and the tuned settings, and nerfacto's defaults are nerfstudio's (1.1.5, as installed), so
+    this package's changes do not change what those rows measured; the harness's evaluation code could, and the
+    commit column says which code evaluated each row. poro-nerfacto rows are never reused this way: its defaults are
+    this package's and change with it.
     """
     states: Dict[str, Dict[str, Any]] = {}
     errors: Dict[str, str] = {}
@@ -721,6 +750,17 @@ def run_many(
             write_csv(csv_path, collect())
 
     for spec in specs:
+        reusable = (baseline_rows or {}).get(spec.run_id, [])
+        if spec.method in NERFACTO_METHODS and spec.run_id not in states and reusable:
+            by_point = {float(r["point"]): r for r in reusable}
+            if all(float(p) in by_point for p in spec.points):
+                rows = [by_point[float(p)] for p in spec.points]
+                states[spec.run_id] = {"rows": rows, "status": "reused", "skipped_points": []}
+                log(f"{spec.run_id}: no run folder; {len(rows)} rows reused from --baseline-rows (commits "
+                    f"{sorted({str(r.get('commit')) for r in rows})}), not trained.")
+                continue
+            log(f"{spec.run_id}: --baseline-rows has points {sorted(by_point)}, not all of {list(spec.points)}; "
+                "training it.")
         try:
             states[spec.run_id] = run(spec, runs_dir, on_row=on_row)
             if states[spec.run_id]["skipped_points"]:

@@ -39,6 +39,10 @@ Per-scene settings take a ``SCENE:`` prefix, and ``--skip SCENE:METHOD`` leaves 
         --method-time-points nerfacto=600,1800 mic_200:nerfacto=600 lego_400:nerfacto=300 \\
         lego_400:poro-nerfacto-mse=120,300 --method-eval-views nerfacto=3 lego_400:nerfacto=1 \\
         --skip lego_400:poro-nerfacto-mle
+
+``--baseline-rows benchmarks/results/scoreboard.csv`` re-runs poro-nerfacto (after a change of its defaults, or on a
+fresh checkout with no ``benchmarks/runs``) against the committed nerfacto rows instead of retraining nerfacto for
+hours; see :func:`harness.run_many`.
 """
 
 from __future__ import annotations
@@ -183,14 +187,19 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     harness.add_common_arguments(parser, default_points=DEFAULT_POINTS,
                                  methods_help=f"default: {DEFAULT_METHODS}; with --quick, all of {harness.METHODS}")
+    parser.add_argument("--baseline-rows", type=Path, default=None, metavar="CSV",
+                        help="reuse nerfacto and nerfacto-tuned rows from this CSV (e.g. the committed "
+                             "benchmarks/results/scoreboard.csv) for runs with no folder in --runs-dir, when it has "
+                             "every requested point: re-runs poro-nerfacto without the baselines' hours of training")
     args = parser.parse_args(argv)
     harness.quiet_warnings()
+    baselines = harness.baseline_rows_from_csv(args.baseline_rows) if args.baseline_rows else None
     prefix = "scoreboard_quick" if args.quick else "scoreboard"
     methods = args.methods or (harness.METHODS if args.quick else DEFAULT_METHODS)
     specs = harness.specs_from_args(args, methods, DEFAULT_SCENES, DEFAULT_METHOD_POINTS, DEFAULT_METHOD_VIEWS)
     facts = harness.machine_facts()
     t0 = time.perf_counter()
-    results = harness.run_many(specs, args.runs_dir, args.out_dir / f"{prefix}.csv")
+    results = harness.run_many(specs, args.runs_dir, args.out_dir / f"{prefix}.csv", baseline_rows=baselines)
     written = write_report(results, specs, args.out_dir, prefix, facts)
     return harness.print_summary(results, [args.out_dir / f"{prefix}.csv", *written], time.perf_counter() - t0)
 

@@ -14,8 +14,9 @@ grid, no early stop    ``early_stop_eps = 0``: every sample the grid keeps is ev
 uniform                ``skip_empty_space = False, early_stop_eps = 0``: every ``delta0`` step in the box
 =====================  ==============================================================================
 
-``warmup``, at equal training time: how often to update the occupancy grid. Before the field has carved out
-empty space the grid is dense, every step marches ~140 samples per ray, and the grid's next update is 16 steps away.
+``warmup``, at equal training time on lego_200 to 600 s: how often to update the occupancy grid (both periods
+pinned). Before the field has carved out empty space the grid is dense, every step marches ~140 samples per ray, and
+with nerfacc's period the grid's next update is 16 steps away.
 
 ``field`` (issue #4), at equal **training time**: the hash grid's and the MLPs' sizes, one at a time around the
 defaults (16 levels, 2^17 rows per level, finest resolution 1024, MLP widths 64).
@@ -100,12 +101,12 @@ STUDIES: Dict[str, Study] = {
             ("every 4 steps", ((M + "occ_update_every", 4),)),
         ),
         scenes=("lego_200",),
-        points="30,60,120",
+        points="30,60,120,300,600",
         unit="s",
         rays_per_batch=None,
         eval_views=13,
         question="The first minute trains at a third of the steady rate while the grid is still dense: does updating "
-        "the grid more often shorten it?",
+        "the grid more often shorten it, and does the extra cost of the updates matter by the scoreboard's 10 minutes?",
     ),
     "widths": Study(
         variants=(

@@ -150,3 +150,41 @@ def test_per_scene_points_views_and_skips(tmp_path: Path):
     args.method_eval_views = ["mic_200:nerfacto=1"]
     with pytest.raises(SystemExit, match="'mic_200' in a per-scene setting"):
         harness.specs_from_args(args, ["nerfacto"], [], {}, {})
+
+
+def test_baseline_rows_are_reused_only_when_whole(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    # A nerfacto run measured earlier (its folder gone, its rows in a committed CSV) is reported from the CSV when
+    # the CSV has every requested point, and trained when it lacks one; poro-nerfacto rows are never reused.
+    from poro_nerfstudio.data import BUNDLED_SCENE
+
+    spec = lambda method, points: harness.RunSpec(scene=BUNDLED_SCENE, method=method, points=points,  # noqa: E731
+                                                  eval_views=3)  # fmt: skip
+    nerfacto, poro = spec("nerfacto", (600.0, 1800.0)), spec("poro-nerfacto-mse", (600.0,))
+    old = [
+        {**dict.fromkeys(harness.CSV_FIELDS), "run_id": s.run_id, "scene": "mic_100", "resolution": "100x100",
+         "method": s.method, "point": p, "unit": "s", "step": 10 * p, "train_time_s": p + 1, "psnr": 20.0,
+         "eval_views": "r_0;r_96;r_192", "per_view_psnr": "r_0=19;r_96=20;r_192=21", "commit": "9960937"}
+        for s in (nerfacto, poro) for p in s.points
+    ]  # fmt: skip
+    committed = tmp_path / "committed.csv"
+    harness.write_csv(committed, old)
+    baselines = harness.baseline_rows_from_csv(committed)
+    assert list(baselines) == [nerfacto.run_id]  # the poro-nerfacto rows are not offered for reuse
+    assert baselines[nerfacto.run_id][0]["commit"] == "9960937"  # an all-digit commit stays text
+
+    trained = []
+    monkeypatch.setattr(harness, "run", lambda s, runs_dir, on_row=None: trained.append(s.method) or
+                        {"rows": [], "status": "trained", "skipped_points": []})  # fmt: skip
+    out = tmp_path / "out.csv"
+    results = harness.run_many([nerfacto, poro], tmp_path / "runs", out, baseline_rows=baselines)
+    assert trained == ["poro-nerfacto-mse"]  # nerfacto came from the CSV, poro-nerfacto was (notionally) trained
+    assert [(r["method"], r["point"]) for r in results.rows] == [("nerfacto", 600.0), ("nerfacto", 1800.0)]
+    assert harness.read_csv(out) == baselines[nerfacto.run_id]  # rewritten as read, commit and all
+
+    trained.clear()
+    longer = spec("nerfacto", (600.0, 1800.0, 3600.0))  # same run id, a point the CSV lacks: train it
+    assert longer.run_id == nerfacto.run_id
+    harness.run_many([longer], tmp_path / "runs", out, baseline_rows=baselines)
+    assert trained == ["nerfacto"]
+    with pytest.raises(SystemExit, match="no such file"):
+        harness.baseline_rows_from_csv(tmp_path / "missing.csv")
