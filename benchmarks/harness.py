@@ -749,18 +749,26 @@ def run_many(
         if csv_path is not None:
             write_csv(csv_path, collect())
 
-    for spec in specs:
+    reused = set()
+    for spec in specs:  # baselines measured earlier, in the CSV from its first write too
         reusable = (baseline_rows or {}).get(spec.run_id, [])
         if spec.method in NERFACTO_METHODS and spec.run_id not in states and reusable:
             by_point = {float(r["point"]): r for r in reusable}
             if all(float(p) in by_point for p in spec.points):
                 rows = [by_point[float(p)] for p in spec.points]
                 states[spec.run_id] = {"rows": rows, "status": "reused", "skipped_points": []}
+                reused.add(spec.run_id)
                 log(f"{spec.run_id}: no run folder; {len(rows)} rows reused from --baseline-rows (commits "
                     f"{sorted({str(r.get('commit')) for r in rows})}), not trained.")
-                continue
-            log(f"{spec.run_id}: --baseline-rows has points {sorted(by_point)}, not all of {list(spec.points)}; "
-                "training it.")
+            else:
+                log(f"{spec.run_id}: --baseline-rows has points {sorted(by_point)}, not all of {list(spec.points)}; "
+                    "training it.")
+    if reused and csv_path is not None:  # a crash in the first run must not leave a CSV without the baselines
+        write_csv(csv_path, collect())
+
+    for spec in specs:
+        if spec.run_id in reused:
+            continue
         try:
             states[spec.run_id] = run(spec, runs_dir, on_row=on_row)
             if states[spec.run_id]["skipped_points"]:

@@ -31,7 +31,7 @@ from nerfstudio.field_components.spatial_distortions import SceneContraction
 from nerfstudio.models.base_model import Model, ModelConfig
 from nerfstudio.utils import colormaps
 
-from poro_nerfstudio import losses, rendering
+from poro_nerfstudio import host_memory, losses, rendering
 from poro_nerfstudio.data import SCENE_BOUNDED_KEY
 from poro_nerfstudio.field import PoroField, initial_logit
 from poro_nerfstudio.occupancy import OccupancyGrid, march_rays, ray_aabb_intersect
@@ -117,6 +117,12 @@ class PoroNerfactoModelConfig(ModelConfig):
     """Update the occupancy grid every this many steps."""
     early_stop_eps: float = 1e-4
     """Drop the samples after a ray's transmittance falls below this (nerfacc's early-stop value). 0 disables it."""
+    # -- host
+    retain_freed_memory: bool = True
+    """Keep freed host memory in the process for the next step instead of returning it to the OS (glibc only; see
+    :mod:`poro_nerfstudio.host_memory`): on a CPU each step otherwise faults in its tensors' pages afresh. Measured
+    on lego_200 (benchmarks/results/host_memory.md). Process-wide, applied when the model is built; no effect
+    without glibc. False: leave malloc as it is."""
     # -- loss
     loss: Literal["mse", "mle"] = "mse"
     """Photometric loss: "mse" on the composited colour, or "mle", the maximum-likelihood loss over where each ray
@@ -168,6 +174,8 @@ class PoroNerfactoModel(Model):
     def populate_modules(self) -> None:
         super().populate_modules()
         cfg = self.config
+        if cfg.retain_freed_memory:
+            host_memory.retain_freed_memory()
         aabb = self.scene_box.aabb.float()
         metadata = self.kwargs.get("metadata") or {}
         self.bounded = bool(metadata.get(SCENE_BOUNDED_KEY, False)) if cfg.bounded is None else cfg.bounded

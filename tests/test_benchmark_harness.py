@@ -172,10 +172,15 @@ def test_baseline_rows_are_reused_only_when_whole(tmp_path: Path, monkeypatch: p
     assert list(baselines) == [nerfacto.run_id]  # the poro-nerfacto rows are not offered for reuse
     assert baselines[nerfacto.run_id][0]["commit"] == "9960937"  # an all-digit commit stays text
 
-    trained = []
-    monkeypatch.setattr(harness, "run", lambda s, runs_dir, on_row=None: trained.append(s.method) or
-                        {"rows": [], "status": "trained", "skipped_points": []})  # fmt: skip
-    out = tmp_path / "out.csv"
+    trained, out = [], tmp_path / "out.csv"
+
+    def fake_run(s, runs_dir, on_row=None):  # stands in for training; the CSV must hold the baselines already
+        trained.append(s.method)
+        assert [r["method"] for r in harness.read_csv(out)] == ["nerfacto", "nerfacto"]
+        return {"rows": [], "status": "trained", "skipped_points": []}
+
+    harness.write_csv(out, old[2:])  # a CSV from before, as if a crash had left it: rewritten before any run
+    monkeypatch.setattr(harness, "run", fake_run)
     results = harness.run_many([nerfacto, poro], tmp_path / "runs", out, baseline_rows=baselines)
     assert trained == ["poro-nerfacto-mse"]  # nerfacto came from the CSV, poro-nerfacto was (notionally) trained
     assert [(r["method"], r["point"]) for r in results.rows] == [("nerfacto", 600.0), ("nerfacto", 1800.0)]
