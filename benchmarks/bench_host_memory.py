@@ -89,7 +89,9 @@ def main() -> int:
     parser.add_argument("--child", nargs=3, metavar=("METHOD", "RETAIN", "STEPS"), help=argparse.SUPPRESS)
     parser.add_argument("--poro-steps", type=int, default=160, help="poro-nerfacto iterations per child")
     parser.add_argument("--nerfacto-steps", type=int, default=8, help="stock nerfacto iterations per child (~6 s each)")
-    parser.add_argument("--repeats", type=int, default=1, help="children per method and setting")
+    parser.add_argument("--repeats", type=int, default=2, help="children per method and setting")
+    parser.add_argument("--methods", nargs="+", default=["poro-nerfacto-mse", "nerfacto"],
+                        choices=["poro-nerfacto-mse", "nerfacto"])
     parser.add_argument("--runs-dir", type=Path, default=harness.DEFAULT_RUNS_DIR)
     parser.add_argument("--out", type=Path, default=harness.DEFAULT_RESULTS_DIR / "host_memory.md")
     args = parser.parse_args()
@@ -99,7 +101,8 @@ def main() -> int:
         return 0
     facts = harness.machine_facts()
     results: List[Dict[str, Any]] = []
-    for method, steps in (("poro-nerfacto-mse", args.poro_steps), ("nerfacto", args.nerfacto_steps)):
+    steps_of = {"poro-nerfacto-mse": args.poro_steps, "nerfacto": args.nerfacto_steps}
+    for method, steps in ((m, steps_of[m]) for m in args.methods):
         for _ in range(args.repeats):
             for retain in ("off", "on"):
                 out = subprocess.run([sys.executable, __file__, "--child", method, retain, str(steps),
@@ -127,8 +130,9 @@ def main() -> int:
                          f"{m['maxrss_mib']:,.0f}"])  # fmt: skip
     md = harness.markdown_header(
         "Training steps with and without retain_freed_memory (glibc malloc keeps freed memory)", facts,
-        [f"scene lego_200, each method's harness config (4096 rays); every row a fresh process; {args.repeats} "
-         "child(ren) per method and setting, medians across them",
+        [f"scene lego_200, each method's harness config (4096 rays); every child a fresh process; {args.repeats} "
+         "children per method and setting, off and on alternated; each cell the median across them; every "
+         "child's step times in host_memory.json",
          f"poro-nerfacto: steps 1-{DENSE_STEPS - 1} are the dense phase, steps {DENSE_STEPS}- the steady phase "
          "(medians of step times); step 0 is in the total only",
          "nerfacto: median of steps 1-; the setting applied by calling retain_freed_memory() before setup",
@@ -137,7 +141,8 @@ def main() -> int:
     md += harness.markdown_table(["method", "retain", "steps", "total s", "speed-up", "dense median ms", "speed-up",
                                   "steady median ms", "speed-up", "faults/step", "sys", "peak RSS MiB"], body)
     harness.write_text(args.out, md)
-    print(f"wrote {args.out}")
+    harness.write_json(args.out.with_suffix(".json"), results)  # every child's step times, faults and CPU seconds
+    print(f"wrote {args.out} and {args.out.with_suffix('.json')}")
     return 0
 
 
