@@ -39,6 +39,13 @@ that returns 0 (:func:`lpips_stubbed`). nerfacto imports the class inside ``popu
 (``from torchmetrics.image.lpip import ...``), so the stub is set on ``torchmetrics.image.lpip``, where that import
 reads it. The harness never reports LPIPS; every nerfacto row says so in ``notes`` (:data:`LPIPS_NOTE`).
 
+Host memory: poro-nerfacto's model applies :func:`poro_nerfstudio.host_memory.retain_freed_memory` (glibc keeps freed
+memory for reuse: fewer page faults, 1.3-1.7x faster early steps on this CPU, ``results/host_memory.md``). The
+setting is process-wide and cannot be undone, so in one harness process a nerfacto run after a poro-nerfacto run
+would have it and one before would not. The harness applies it at the start of every run, for every method, so that
+all of them train under the same malloc whatever their order; nerfacto's run id records it (``host_memory`` in its
+fingerprint), so nerfacto rows measured before (without it) are not taken for rows measured with it.
+
 Resume and skip: each run has a folder under ``runs_dir`` holding ``state.json`` (steps done, cumulative training
 seconds, the rows evaluated so far) and the checkpoint of its last point, both written atomically (a temporary file
 and ``os.replace``). A run whose requested points are all evaluated is skipped without building anything; an
@@ -407,6 +414,8 @@ class RunSpec:
             "seed": self.seed,
             "device": self.device,
             "tuned": NERFACTO_TUNED if self.method == "nerfacto-tuned" else None,
+            # nerfacto rows measured before the harness retained freed memory for every method have no such key
+            **({"host_memory": "retain_freed_memory"} if self.method in NERFACTO_METHODS else {}),
             "overrides": [list(kv) for kv in self.overrides],
         }
 
@@ -551,6 +560,9 @@ def run(spec: RunSpec, runs_dir: Path, on_row: Optional[Callable[[Dict[str, Any]
     """
     from nerfstudio.engine.callbacks import TrainingCallbackLocation
 
+    from poro_nerfstudio.host_memory import retain_freed_memory
+
+    retain_freed_memory()  # every method, before anything is built: see the module doc ("Host memory")
     run_dir = Path(runs_dir) / spec.run_id
     state_path = run_dir / "state.json"
     if state_path.is_file():

@@ -41,8 +41,9 @@ Per-scene settings take a ``SCENE:`` prefix, and ``--skip SCENE:METHOD`` leaves 
         --skip lego_400:poro-nerfacto-mle
 
 ``--baseline-rows benchmarks/results/scoreboard.csv`` re-runs poro-nerfacto (after a change of its defaults, or on a
-fresh checkout with no ``benchmarks/runs``) against the committed nerfacto rows instead of retraining nerfacto for
-hours; see :func:`harness.run_many`.
+fresh checkout with no ``benchmarks/runs``) against committed nerfacto rows instead of retraining nerfacto for hours,
+where their run ids match (see :func:`harness.run_many`). The rows committed before the harness retained freed
+memory for every method do not match: their run ids lack ``host_memory``.
 """
 
 from __future__ import annotations
