@@ -40,7 +40,7 @@ that returns 0 (:func:`lpips_stubbed`). nerfacto imports the class inside ``popu
 reads it. The harness never reports LPIPS; every nerfacto row says so in ``notes`` (:data:`LPIPS_NOTE`).
 
 Host memory: poro-nerfacto's model applies :func:`poro_nerfstudio.host_memory.retain_freed_memory` (glibc keeps freed
-memory for reuse: fewer page faults, 1.3-1.7x faster early steps on this CPU, ``results/host_memory.md``). The
+memory for reuse: 1.37x over the first 160 training steps on lego_200, ``results/host_memory.md``). The
 setting is process-wide and cannot be undone, so in one harness process a nerfacto run after a poro-nerfacto run
 would have it and one before would not. The harness applies it at the start of every run, for every method, so that
 all of them train under the same malloc whatever their order; nerfacto's run id records it (``host_memory`` in its

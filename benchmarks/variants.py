@@ -96,9 +96,9 @@ STUDIES: Dict[str, Study] = {
     ),
     "warmup": Study(
         variants=(
-            ("grid update every 16 steps (default)", ((M + "occ_update_every", 16),)),  # pinned: not the field
-            # study's default run, which is past the first minute's points
-            ("every 4 steps", ((M + "occ_update_every", 4),)),
+            ("grid update every 16 steps (nerfacc's)", ((M + "occ_update_every", 16),)),  # both pinned: the study
+            # means the same whichever is the default
+            ("every 4 steps (the default since this study)", ((M + "occ_update_every", 4),)),
         ),
         scenes=("lego_200",),
         points="30,60,120,300,600",
