@@ -1,11 +1,11 @@
 """Tier 2, behaviour: retain_freed_memory keeps freed blocks for reuse, so re-allocating does not fault pages in.
 
 Each case is a fresh interpreter (the setting is process-wide and cannot be undone). The child allocates, fills and
-frees a 64 MiB tensor sixteen times and counts minor page faults (``getrusage``) over the last four: without the
+frees a 64 MiB tensor 32 times and counts minor page faults (``getrusage``) over the last four: without the
 setting glibc ``mmap``s and ``munmap``s every such block, so each round faults in all 16,384 of its 4 KiB pages;
 with it, once the heap has grown to its working size, the rounds reuse it and fault almost nothing. How many rounds
 that takes depends on what the process allocated before (measured: 3 in one venv, 7 and 8 in another), so the
-first twelve are not counted. No timing is measured.
+first 28 are not counted. No timing is measured.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ again = host_memory.retain_freed_memory() if sys.argv[1] == "on" else None
 def block():
     x = torch.ones(16 << 20)  # 64 MiB of float32, every page written
     del x
-for _ in range(12):  # the heap grows to its working size (measured: glibc settles within 8 rounds)
+for _ in range(28):  # the heap grows to its working size (measured: glibc settles within 8 rounds)
     block()
 f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 for _ in range(4):
