@@ -2,7 +2,7 @@
 
 The setting is process-wide and cannot be undone, so every measurement is a fresh child process (this script with
 ``--child``) that builds the method on lego_200 through :func:`harness.build_config` and times its first ``steps``
-training iterations exactly as the harness does (``pipeline.train``, callbacks, ``train_iteration``). The child
+training iterations with the harness's own :func:`harness.train_iteration`. The child
 reports, over those iterations: the step times, minor page faults (``getrusage``), user and system CPU seconds and
 peak RSS. Children run one after the other, off and on alternated, each method ``--repeats`` times.
 
@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import resource
 import statistics
 import subprocess
@@ -51,19 +52,11 @@ def child(method: str, retain: bool, steps: int, runs_dir: Path) -> Dict[str, An
     with harness.lpips_stubbed():
         trainer = config.setup(local_rank=0, world_size=1)
         trainer.setup(test_mode="test")
-    from nerfstudio.engine.callbacks import TrainingCallbackLocation
-
-    before, after = TrainingCallbackLocation.BEFORE_TRAIN_ITERATION, TrainingCallbackLocation.AFTER_TRAIN_ITERATION
     times = []
     r0 = resource.getrusage(resource.RUSAGE_SELF)
     for step in range(steps):
         t0 = time.perf_counter()
-        trainer.pipeline.train()
-        for callback in trainer.callbacks:
-            callback.run_callback_at_location(step, location=before)
-        trainer.train_iteration(step)
-        for callback in trainer.callbacks:
-            callback.run_callback_at_location(step, location=after)
+        harness.train_iteration(trainer, step)
         times.append(time.perf_counter() - t0)
     r1 = resource.getrusage(resource.RUSAGE_SELF)
     return {"method": method, "retain": retain, "steps": steps, "times": times,
@@ -76,7 +69,7 @@ def summarise(r: Dict[str, Any]) -> Dict[str, float]:
     dense, steady = t[1:DENSE_STEPS], t[DENSE_STEPS:]  # the first step carries one-off setup costs
     return {
         "total_s": sum(t),
-        "dense_ms": statistics.median(dense) * 1e3 if r["method"] in harness.PORO_METHODS else float("nan"),
+        "dense_ms": statistics.median(dense) * 1e3 if r["method"] in harness.PORO_METHODS else math.nan,
         "steady_ms": statistics.median(steady) * 1e3 if steady else statistics.median(t[1:]) * 1e3,
         "faults_per_step": r["minflt"] / r["steps"],
         "sys_fraction": r["stime"] / max(r["utime"] + r["stime"], 1e-9),
@@ -119,13 +112,14 @@ def main() -> int:
         rows = {retain: [summarise(r) for r in results if r["method"] == method and r["retain"] == retain]
                 for retain in (False, True)}  # fmt: skip
         med = {k: {f: statistics.median(s[f] for s in v) for f in v[0]} for k, v in rows.items()}
+        steps = next(r["steps"] for r in results if r["method"] == method)
         for retain in (False, True):
             m = med[retain]
             ratio = lambda f: f"{med[False][f] / m[f]:.2f}x" if retain else "1"  # noqa: E731
-            steps = next(r["steps"] for r in results if r["method"] == method)
+            no_dense = math.isnan(m["dense_ms"])  # nerfacto has no dense phase
             body.append([method, "on" if retain else "off", steps, f"{m['total_s']:.1f}", ratio("total_s"),
-                         "" if m["dense_ms"] != m["dense_ms"] else f"{m['dense_ms']:.0f}",
-                         "" if m["dense_ms"] != m["dense_ms"] else ratio("dense_ms"), f"{m['steady_ms']:.0f}",
+                         "" if no_dense else f"{m['dense_ms']:.0f}",
+                         "" if no_dense else ratio("dense_ms"), f"{m['steady_ms']:.0f}",
                          ratio("steady_ms"), f"{m['faults_per_step']:,.0f}", f"{m['sys_fraction']:.0%}",
                          f"{m['maxrss_mib']:,.0f}"])  # fmt: skip
     md = harness.markdown_header(

@@ -552,14 +552,27 @@ def model_settings(config: Any) -> Dict[str, str]:
     return {f.name: repr(getattr(model, f.name)) for f in dataclasses.fields(model) if f.name != "_target"}
 
 
+def train_iteration(trainer: Any, step: int) -> Tuple[torch.Tensor, Dict[str, torch.Tensor]]:
+    """One training iteration as ``Trainer.train`` runs it, minus the viewer and the logging (the module doc's
+    clock runs around exactly this): ``pipeline.train()``, the BEFORE_TRAIN_ITERATION callbacks,
+    ``trainer.train_iteration(step)``, the AFTER_TRAIN_ITERATION callbacks. Returns the loss and the metrics."""
+    from nerfstudio.engine.callbacks import TrainingCallbackLocation
+
+    trainer.pipeline.train()
+    for callback in trainer.callbacks:
+        callback.run_callback_at_location(step, location=TrainingCallbackLocation.BEFORE_TRAIN_ITERATION)
+    loss, _, metrics_dict = trainer.train_iteration(step)
+    for callback in trainer.callbacks:
+        callback.run_callback_at_location(step, location=TrainingCallbackLocation.AFTER_TRAIN_ITERATION)
+    return loss, metrics_dict
+
+
 def run(spec: RunSpec, runs_dir: Path, on_row: Optional[Callable[[Dict[str, Any]], None]] = None) -> Dict[str, Any]:
     """Train and evaluate ``spec`` up to its last point, resuming or skipping as the module doc says.
 
     Returns the run's state: ``rows`` (one dict per evaluated point, :data:`CSV_FIELDS`), ``status`` ("skipped",
     "trained" or "resumed"), ``steps_done``, ``train_time_s`` and ``skipped_points`` (points already passed).
     """
-    from nerfstudio.engine.callbacks import TrainingCallbackLocation
-
     from poro_nerfstudio.host_memory import retain_freed_memory
 
     retain_freed_memory()  # every method, before anything is built: see the module doc ("Host memory")
@@ -624,13 +637,12 @@ def run(spec: RunSpec, runs_dir: Path, on_row: Optional[Callable[[Dict[str, Any]
         state["resumes"] += 1
         log(f"{spec.run_id}: resumed at step {state['steps_done']}, {state['train_time_s']:.1f} s of training.")
     state["status"] = "resumed" if resumed else "trained"
-    pipeline, callbacks = trainer.pipeline, trainer.callbacks
+    pipeline = trainer.pipeline
     device = torch.device(pipeline.device)
     dataset = pipeline.datamanager.eval_dataset
     views = select_views(spec.eval_views, len(dataset))
     rays_per_batch = config.pipeline.datamanager.train_num_rays_per_batch
     resolution = f"{int(dataset.cameras.height[0])}x{int(dataset.cameras.width[0])}"
-    before, after = TrainingCallbackLocation.BEFORE_TRAIN_ITERATION, TrainingCallbackLocation.AFTER_TRAIN_ITERATION
 
     for point in pending:
         if _progress(state, spec.unit) >= point:  # one iteration went past this point and the previous one
@@ -643,12 +655,7 @@ def run(spec: RunSpec, runs_dir: Path, on_row: Optional[Callable[[Dict[str, Any]
         while _progress(state, spec.unit) < point:
             step = state["steps_done"]
             t0 = time.perf_counter()
-            pipeline.train()
-            for callback in callbacks:
-                callback.run_callback_at_location(step, location=before)
-            loss, _, metrics_dict = trainer.train_iteration(step)
-            for callback in callbacks:
-                callback.run_callback_at_location(step, location=after)
+            loss, metrics_dict = train_iteration(trainer, step)
             _sync(device)
             state["train_time_s"] += time.perf_counter() - t0
             state["steps_done"] += 1
@@ -691,7 +698,7 @@ def run(spec: RunSpec, runs_dir: Path, on_row: Optional[Callable[[Dict[str, Any]
             f"on {row['n_eval_views']} views, {row['train_rays_per_s']:.0f} rays/s")  # fmt: skip
         if on_row is not None:
             on_row(row)
-    del trainer, pipeline, callbacks
+    del trainer, pipeline
     gc.collect()  # free this run's model and optimiser state before the next run is built
     return state
 

@@ -6,14 +6,15 @@ A training step on the CPU allocates and frees the same few hundred MiB of tenso
 ``mmap`` and gives it back with ``munmap`` when torch frees it, and it trims the top of its heap back to the OS.
 The next step's tensors then touch new pages, and the kernel takes one minor page fault per 4 KiB page and zeroes
 it. Measured on lego_200 with poro-nerfacto's defaults (``benchmarks/bench_host_memory.py``,
-``benchmarks/results/host_memory.md``): about 100,000 faults per training step while the occupancy grid is still
-dense, and a fifth of the process's CPU time in the kernel.
+``benchmarks/results/host_memory.md``): about 110,000 faults per training step over the first 160 steps, and a
+quarter of the process's CPU time in the kernel.
 
 :func:`retain_freed_memory` sets glibc's ``mallopt`` so that ``malloc`` never serves a block by ``mmap``
 (``M_MMAP_MAX = 0``) and trims its heap only when 2 GiB at its top are free (``M_TRIM_THRESHOLD``, the largest
-value the ``int`` argument takes), growing it in 64 MiB steps (``M_TOP_PAD``). Freed blocks stay in the heap and the next step reuses them, already faulted in.
+value the ``int`` argument takes), growing it in 64 MiB steps (``M_TOP_PAD``). Freed blocks stay in the heap and
+the next step reuses them, already faulted in.
 
-What it costs: the process keeps its peak heap until it exits (peak RSS +22% in the measurement above), and it is
+What it costs: the process keeps its peak heap until it exits (peak RSS +20% in the measurement above), and it is
 process-wide and cannot be undone: it also applies to everything else in the process. Where it breaks: on a C library
 other than glibc (musl, macOS, Windows) there is no ``mallopt`` with these options, and nothing is changed. It does
 not touch CUDA memory, which torch's caching allocator already keeps.

@@ -115,8 +115,9 @@ class PoroNerfactoModelConfig(ModelConfig):
     """Steps during which every cell is re-evaluated at each update (nerfacc: 256; CPU runs are short)."""
     occ_update_every: int = 4
     """Update the occupancy grid every this many steps. 4, not nerfacc's 16: the grid's running max decays once per
-    update, so on a CPU, where the first steps with a dense grid are slow, carving out empty space in 4x fewer steps
-    shortens them (lego_200, equal time: +1.9 dB at 30 s, +0.4 dB at 600 s; benchmarks/results/warmup.md)."""
+    update, so updating 4x as often carves out empty space sooner, which matters on a CPU, where the first steps
+    with a dense grid are slow (lego_200, equal time: +1.9 dB at 30 s, +0.4 dB at 600 s;
+    benchmarks/results/warmup.md)."""
     early_stop_eps: float = 1e-4
     """Drop the samples after a ray's transmittance falls below this (nerfacc's early-stop value). 0 disables it."""
     # -- host
