@@ -219,6 +219,11 @@ def _view_number(file_path: str) -> Optional[int]:
     return int(m.group(1)) if m else None
 
 
+def is_real_capture(scene: Path) -> bool:
+    """A nerfstudio-data capture (``transforms.json`` with a test list), read by ``nerfstudio-data`` as it is."""
+    return (Path(scene) / "transforms.json").is_file() and not (Path(scene) / "transforms_train.json").is_file()
+
+
 def protocol_scene(scene: Path, cache_dir: Path) -> Path:
     """A folder that reads as ``scene`` with only the protocol's test views: every 8th of the 200 (r_0, r_8, ...).
 
@@ -228,6 +233,8 @@ def protocol_scene(scene: Path, cache_dir: Path) -> Path:
     folder, so every method sees the same views.
     """
     scene = Path(scene).resolve()
+    if is_real_capture(scene):
+        return scene  # its transforms.json lists the test images: every method reads the same ones
     transforms = scene / "transforms_test.json"
     if not transforms.is_file():
         raise ValueError(f"scene {scene} has no transforms_test.json; pass a Blender-synthetic scene folder.")
@@ -296,6 +303,8 @@ def build_config(
 
     The returned config is a deep copy: nerfstudio's registered configs are never modified.
     """
+    from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
+
     if method in PORO_METHODS:
         from importlib.metadata import entry_points
 
@@ -305,7 +314,7 @@ def build_config(
         config = copy.deepcopy(ep.load().config)
         config.pipeline.datamanager.dataparser = PoroBlenderDataParserConfig(
             data=Path(scene), alpha_color="white", test_every=1  # protocol_scene already kept every 8th view
-        )
+        ) if not is_real_capture(scene) else NerfstudioDataParserConfig(data=Path(scene))
         config.pipeline.model.loss = method.rsplit("-", 1)[1]
     elif method in NERFACTO_METHODS:
         from nerfstudio.configs.method_configs import method_configs
@@ -315,12 +324,15 @@ def build_config(
         config = copy.deepcopy(method_configs["nerfacto"])
         parallel = config.pipeline.datamanager
         config.pipeline.datamanager = VanillaDataManagerConfig(
-            dataparser=BlenderDataParserConfig(data=Path(scene), alpha_color="white"),
+            dataparser=BlenderDataParserConfig(data=Path(scene), alpha_color="white")
+            if not is_real_capture(scene) else NerfstudioDataParserConfig(data=Path(scene)),
             train_num_rays_per_batch=parallel.train_num_rays_per_batch,
             eval_num_rays_per_batch=parallel.eval_num_rays_per_batch,
         )
         config.pipeline.model.implementation = "torch"
         if method == "nerfacto-tuned":
+            if is_real_capture(scene):
+                raise ValueError(f"nerfacto-tuned is tuned for bounded Blender scenes; {scene} is a real capture.")
             for dotted, value in NERFACTO_TUNED.items():
                 set_dotted(config, dotted, value)
     else:
@@ -436,11 +448,15 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def load_ground_truth(filename: Path) -> Tuple[torch.Tensor, torch.Tensor]:
-    """The RGBA PNG ``filename`` as (rgb composited on white [H, W, 3], alpha [H, W]), floats in [0, 1]."""
+def load_ground_truth(filename: Path) -> Tuple[torch.Tensor, Optional[torch.Tensor]]:
+    """The RGBA PNG ``filename`` as (rgb composited on white [H, W, 3], alpha [H, W]), floats in [0, 1]; an image
+    without alpha (a real capture) as (rgb, None): it has no silhouette to score."""
     from PIL import Image
 
-    rgba = torch.from_numpy(np.asarray(Image.open(filename).convert("RGBA"), dtype=np.float32) / 255.0)
+    image = Image.open(filename)
+    rgba = torch.from_numpy(np.asarray(image.convert("RGBA"), dtype=np.float32) / 255.0)
+    if "A" not in image.getbands():  # a real capture: no silhouette
+        return rgba[..., :3], None
     alpha = rgba[..., 3]
     rgb = rgba[..., :3] * alpha[..., None] + (1.0 - alpha[..., None])
     return rgb, alpha
@@ -476,13 +492,13 @@ def evaluate(model: Any, dataset: Any, views: Sequence[int]) -> Dict[str, Any]:
         pred, target = rgb.permute(2, 0, 1)[None], gt_rgb.permute(2, 0, 1)[None]
         psnrs.append(float(peak_signal_noise_ratio(pred, target, data_range=1.0)))
         ssims.append(float(structural_similarity_index_measure(pred, target, data_range=1.0)))
-        if "accumulation" in outputs:
+        if "accumulation" in outputs and alpha is not None:
             acc = outputs["accumulation"].float().cpu()[..., 0]
             sil.append(float((acc - alpha).abs().mean()))
             background = alpha == 0
             floaters.append(float(acc[background].mean()) if background.any() else 0.0)
         if "weight_entropy" in outputs:
-            obj = alpha > OBJECT_ALPHA
+            obj = alpha > OBJECT_ALPHA if alpha is not None else torch.ones(rgb.shape[:2], dtype=torch.bool)
             entropies.append(float(outputs["weight_entropy"].float().cpu()[..., 0][obj].mean()) if obj.any() else 0.0)
         if "samples_per_ray" in outputs:
             spr.append(float(outputs["samples_per_ray"].float().mean()))
@@ -1082,9 +1098,9 @@ def resolve_scene(name: str, data_root: Path) -> Path:
     """A scene folder given as a path or as a name under ``data_root``; exits with the fix if it is not a Blender
     scene (no ``transforms_train.json``)."""
     scene = Path(name) if Path(name).is_dir() else Path(data_root) / name
-    if not (scene / "transforms_train.json").is_file():
-        raise SystemExit(f"scene {scene} is not a Blender scene folder (no transforms_train.json); "
-                         "pass scene folders, or names under --data-root.")
+    if not (scene / "transforms_train.json").is_file() and not is_real_capture(scene):
+        raise SystemExit(f"scene {scene} is neither a Blender scene folder (transforms_train.json) nor a real "
+                         "capture (transforms.json); pass scene folders, or names under --data-root.")
     return scene
 
 

@@ -13,12 +13,15 @@ from nerfstudio.engine.schedulers import ExponentialDecaySchedulerConfig
 from nerfstudio.pipelines.base_pipeline import VanillaPipelineConfig
 from nerfstudio.plugins.types import MethodSpecification
 
-from poro_nerfstudio.data import PoroBlenderDataParserConfig
+from poro_nerfstudio.data import PoroAutoDataParserConfig
 from poro_nerfstudio.datamanager import PoroDataManagerConfig
 from poro_nerfstudio.model import PoroNerfactoModelConfig
 from poro_nerfstudio.trainer import PoroTrainerConfig
 
-MAX_ITERATIONS = 1000  # the bundled scene passes 20 dB test PSNR well before this on 2 CPU cores (README)
+MAX_ITERATIONS = 6000
+"""Cap on the automatic training length (``PoroTrainerConfig.train_epochs``: 2 passes over the training pixels,
+at least 1000 iterations): the bundled scene trains 1000 iterations, lego_200 3,907, a 500 px real capture of
+50 images the cap (about 45 min on 2 CPU cores at poro-nerfacto's ~0.45 s per step there)."""
 
 poro_nerfacto = MethodSpecification(
     config=PoroTrainerConfig(
@@ -32,7 +35,7 @@ poro_nerfacto = MethodSpecification(
         save_only_latest_checkpoint=True,
         pipeline=VanillaPipelineConfig(
             datamanager=PoroDataManagerConfig(
-                dataparser=PoroBlenderDataParserConfig(),
+                dataparser=PoroAutoDataParserConfig(),
                 train_num_rays_per_batch=2048,  # CPU: more, cheaper steps beat fewer big ones early on
                 eval_num_rays_per_batch=4096,
             ),
@@ -41,7 +44,7 @@ poro_nerfacto = MethodSpecification(
         optimizers={
             "fields": {
                 "optimizer": AdamOptimizerConfig(lr=1e-2, eps=1e-15),
-                "scheduler": ExponentialDecaySchedulerConfig(lr_final=1e-3, max_steps=MAX_ITERATIONS * 5),
+                "scheduler": ExponentialDecaySchedulerConfig(lr_final=1e-3, max_steps=5000),
             },
             "camera_opt": {
                 "optimizer": AdamOptimizerConfig(lr=1e-3, eps=1e-15),

@@ -3,6 +3,7 @@
 - ``BUNDLED_SCENE``: a 100x100 copy of the CC-0 Blender ``mic`` scene (50 train, 4 val and 25 test views, the test
   views being every 8th of the original 200), made by ``tools/make_bundled_scene.py``. With no ``--data``,
   ``ns-train poro-nerfacto`` trains on it.
+- :class:`PoroAutoDataParserConfig`: the method's default; detects a Blender, nerfstudio or COLMAP folder.
 - :class:`PoroBlenderDataParserConfig` (``poro-blender-data``): nerfstudio's Blender parser, plus a clear error when the
   data folder or a ``transforms_<split>.json`` is missing, and ``test_every`` to evaluate on every n-th test view
   (the project's benchmark protocol is every 8th).
@@ -67,9 +68,91 @@ class PoroBlender(Blender):
         return outputs
 
 
+COLMAP_MODEL_DIRS = ("sparse/0", "colmap/sparse/0", "sparse")
+"""Where :class:`PoroAutoDataParserConfig` looks for a COLMAP model (``cameras.bin`` or ``cameras.txt``), in order,
+relative to ``--data``: COLMAP's own layout first, then ``ns-process-data``'s."""
+
+
+def detect_layout(data: Path) -> tuple[str, Path]:
+    """Which layout a ``--data`` path holds, and the path to hand to that layout's parser.
+
+    - ``"blender"``: a folder with ``transforms_train.json`` (Blender-synthetic);
+    - ``"nerfstudio"``: a folder with ``transforms.json``, or a ``.json`` file (``ns-process-data`` output);
+    - ``"colmap"``: a folder with a COLMAP model in one of :data:`COLMAP_MODEL_DIRS` and an ``images/`` folder;
+      the returned path is the model folder, relative to ``data``.
+
+    Checked in that order (an ``ns-process-data`` folder holds both ``transforms.json`` and ``colmap/sparse/0``;
+    its transforms win, as in nerfstudio). Raises ``ValueError`` naming what it looked for otherwise.
+
+    Example: a folder holding ``sparse/0/cameras.bin`` and ``images/`` -> ``("colmap", Path("sparse/0"))``.
+    """
+    data = Path(data)
+    if data.is_file() and data.suffix == ".json":
+        return "nerfstudio", data
+    if not data.is_dir():
+        raise ValueError(
+            f"--data {data} is neither a folder nor a transforms .json file. Pass a Blender scene folder "
+            "(transforms_train.json), a nerfstudio capture (transforms.json, e.g. from ns-process-data) or a COLMAP "
+            "folder (sparse/0 and images/), or leave --data out to use the bundled mic scene."
+        )
+    if (data / "transforms_train.json").is_file():
+        return "blender", data
+    if (data / "transforms.json").is_file():
+        return "nerfstudio", data
+    for model in COLMAP_MODEL_DIRS:
+        if any((data / model / f"cameras.{ext}").is_file() for ext in ("bin", "txt")):
+            if not (data / "images").is_dir():
+                raise ValueError(
+                    f"--data {data} has a COLMAP model in {model}/ but no images/ folder beside it. Put the images "
+                    "COLMAP registered in images/, or pass `colmap --images-path DIR` after the method's options."
+                )
+            return "colmap", Path(model)
+    raise ValueError(
+        f"--data {data}: no known layout. Looked for transforms_train.json (Blender), transforms.json (nerfstudio, "
+        f"ns-process-data) and a COLMAP model (cameras.bin or cameras.txt in {', '.join(COLMAP_MODEL_DIRS)}). "
+        "Run `ns-process-data images --data PHOTOS --output-dir CAPTURE` on a folder of photos first, or name a "
+        "dataparser explicitly, e.g. `ns-train poro-nerfacto --data DIR nerfstudio-data`."
+    )
+
+
+@dataclass
+class PoroAutoDataParserConfig(PoroBlenderDataParserConfig):
+    """Reads ``--data`` in whichever layout it holds (see :func:`detect_layout`): Blender, nerfstudio or COLMAP.
+
+    The layout picks the parser, each with its own defaults: :class:`PoroBlender` (white background, ``test_every``),
+    nerfstudio's ``nerfstudio-data`` (orientation, centring and scale from the poses; the split from
+    ``train_filenames``/``test_filenames`` when the json has them) and nerfstudio's ``colmap`` (every 8th image held
+    out). An explicit dataparser subcommand (``blender-data``, ``nerfstudio-data``, ``colmap``, ...) replaces this one.
+    """
+
+    _target: Type = field(default_factory=lambda: PoroBlender)
+
+    def resolved(self):
+        """The concrete parser config for ``self.data``."""
+        kind, path = detect_layout(self.data)
+        if kind == "blender":
+            return PoroBlenderDataParserConfig(data=self.data, alpha_color=self.alpha_color, test_every=self.test_every,
+                                               scale_factor=self.scale_factor)
+        if kind == "nerfstudio":
+            from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
+
+            return NerfstudioDataParserConfig(data=path)
+        from nerfstudio.data.dataparsers.colmap_dataparser import ColmapDataParserConfig
+
+        return ColmapDataParserConfig(data=self.data, colmap_path=path)
+
+    def setup(self, **kwargs):
+        return self.resolved().setup(**kwargs)
+
+
 poro_blender_dataparser = DataParserSpecification(
     config=PoroBlenderDataParserConfig(),
     description="Blender-synthetic scenes, checked, with --test-every; defaults to poro_nerfstudio's bundled mic scene.",
 )
 
 
+
+poro_auto_dataparser = DataParserSpecification(
+    config=PoroAutoDataParserConfig(),
+    description="poro-nerfacto's default: reads a Blender, nerfstudio (transforms.json) or COLMAP folder, detected.",
+)

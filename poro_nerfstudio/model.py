@@ -35,8 +35,9 @@ from poro_nerfstudio import host_memory, losses, rendering
 from poro_nerfstudio.data import SCENE_BOUNDED_KEY
 from poro_nerfstudio.field import PoroField, initial_logit
 from poro_nerfstudio.occupancy import OccupancyGrid, march_rays, ray_aabb_intersect
+from poro_nerfstudio.sample_selection import select_samples
 
-BACKGROUNDS = ("white", "black", "random")
+BACKGROUNDS = ("auto", "white", "black", "random", "last_sample")
 USEFUL_WEIGHT = 1e-4  # a sample "counts" when its weight is above this: the same as nerfacc's early-stop transmittance
 
 
@@ -56,9 +57,11 @@ class PoroNerfactoModelConfig(ModelConfig):
     """No sample closer to the camera than this (world units)."""
     far_plane: float = 1000.0
     """No sample farther than this (world units); unbounded scenes are also limited by the grid's outer cascade."""
-    background_color: Literal["white", "black", "random"] = "white"
+    background_color: Literal["auto", "white", "black", "random", "last_sample"] = "auto"
     """Colour a ray shows when it escapes, with nerfstudio's semantics ("random": a random colour per ray in
-    training, black in evaluation). Blender data composites its RGBA images on white, so "white" matches it."""
+    training, black in evaluation; "last_sample": the colour of the ray's last sample, as nerfacto on real data).
+    auto: "white" for bounded scenes (Blender data composites its RGBA images on white), "last_sample" for
+    unbounded ones (a real capture has no background colour: what a ray shows beyond the grid is scene)."""
     bounded: Optional[bool] = None
     """Bounded scene (no contraction, one grid level, uniform steps). None: follow the data, i.e. bounded when every
     training camera lies outside the scene box (object-centric captures such as Blender's)."""
@@ -118,6 +121,9 @@ class PoroNerfactoModelConfig(ModelConfig):
     update, so updating 4x as often carves out empty space sooner, which matters on a CPU, where the first steps
     with a dense grid are slow (lego_200, equal time: +1.9 dB at 30 s, +0.4 dB at 600 s;
     benchmarks/results/warmup.md)."""
+    min_weight: Optional[float] = None
+    """Drop samples whose compositing weight, from the no-grad pass, is below this, in training and rendering alike
+    (:mod:`poro_nerfstudio.sample_selection`). None: 0 for bounded scenes, 1e-3 for unbounded ones."""
     early_stop_eps: float = 1e-4
     """Drop the samples after a ray's transmittance falls below this (nerfacc's early-stop value). 0 disables it."""
     # -- host
@@ -157,6 +163,8 @@ class PoroNerfactoModelConfig(ModelConfig):
             raise ValueError(f"--pipeline.model.mle-eps must be in (0, 0.5), got {self.mle_eps}; try 1e-3.")
         if not 0 < self.init_accumulation < 1:
             raise ValueError(f"--pipeline.model.init-accumulation must be in (0, 1), got {self.init_accumulation}.")
+        if self.min_weight is not None and not 0 <= self.min_weight < 1:
+            raise ValueError(f"--pipeline.model.min-weight must be in [0, 1), got {self.min_weight}; try 1e-3.")
         if not 0 <= self.early_stop_eps < 1:
             raise ValueError(f"--pipeline.model.early-stop-eps must be in [0, 1), got {self.early_stop_eps}.")
         if self.occ_update_every < 1 or self.grid_resolution < 1:
@@ -185,6 +193,10 @@ class PoroNerfactoModel(Model):
         diagonal = float((aabb[1] - aabb[0]).norm())
         self.delta0 = cfg.delta0 if cfg.delta0 is not None else diagonal / 512
         self.cone_angle = cfg.cone_angle if cfg.cone_angle is not None else (0.0 if self.bounded else 1.0 / 256)
+        self.min_weight = cfg.min_weight if cfg.min_weight is not None else (0.0 if self.bounded else 1e-3)
+        self.background_color = cfg.background_color
+        if self.background_color == "auto":
+            self.background_color = "white" if self.bounded else "random"
         use_appearance = cfg.use_appearance_embedding if cfg.use_appearance_embedding is not None else not self.bounded
         camera_mode = cfg.camera_optimizer_mode
         if camera_mode == "auto":
@@ -247,6 +259,13 @@ class PoroNerfactoModel(Model):
                 n=self.config.occ_update_every,
             )
 
+        if self.config.skip_empty_space and not self.bounded:
+            cameras = training_callback_attributes.pipeline.datamanager.train_dataset.cameras
+            self.occupancy_grid.mark_invisible_cells(
+                cameras.camera_to_worlds,
+                torch.cat([cameras.fx, cameras.fy, cameras.cx, cameras.cy], dim=-1),
+                torch.cat([cameras.width, cameras.height], dim=-1),
+            )
         return [
             TrainingCallback(
                 where_to_run=[TrainingCallbackLocation.BEFORE_TRAIN_ITERATION],
@@ -257,19 +276,14 @@ class PoroNerfactoModel(Model):
 
     def background(self, num_rays: int, device: torch.device) -> Float[Tensor, "num_rays 3"]:
         """The background each ray shows when it escapes (nerfstudio's semantics for "random")."""
-        bg = self.config.background_color
-        if bg == "random" and not self.training:
-            bg = "black"
+        bg = self.background_color
+        if bg == "random" and self.training:
+            # One colour per ray, used for the prediction and the target alike: nerfstudio's "random" semantics
+            # (blend_background_for_loss_computation) written as an ordinary per-ray background tensor.
+            return torch.rand(num_rays, 3, device=device)
+        if bg in ("last_sample", "random"):
+            bg = "black"  # last_sample: replaced by the samples' colours in get_outputs; black for rays with none
         return rendering.get_background_color(bg, (num_rays, 3), device).expand(num_rays, 3)
-
-    def _early_stop_mask(self, logits: Tensor, ray_indices: Tensor, num_rays: int, deltas: Tensor) -> Optional[Tensor]:
-        """Samples to keep: those whose (exclusive) transmittance is still >= ``early_stop_eps``; None keeps all."""
-        if self.config.early_stop_eps <= 0 or logits.shape[0] == 0:
-            return None
-        _, transmittance = rendering.weights_from_logits_packed(
-            logits, ray_indices, num_rays, deltas=deltas, delta0=self.delta0
-        )
-        return transmittance >= self.config.early_stop_eps
 
     @staticmethod
     def _select(keep: Optional[Tensor], *tensors: Tensor) -> Tuple[Tensor, ...]:
@@ -299,20 +313,14 @@ class PoroNerfactoModel(Model):
             deltas = t_ends - t_starts
             t_mids = (t_starts + t_ends) / 2
             positions = rays_o[ray_indices] + rays_d[ray_indices] * t_mids[:, None]
-        if torch.is_grad_enabled():
-            # Training: a cheap no-grad pass of the rho head finds where each ray terminates, then only the survivors
-            # are evaluated again with autograd (the backward pass is the expensive part).
-            with torch.no_grad():
-                keep = self._early_stop_mask(self.field.logits(positions), ray_indices, num_rays, deltas)
-            ray_indices, deltas, t_mids, positions = self._select(keep, ray_indices, deltas, t_mids, positions)
-            logits, geo_features = self.field.logits_and_features(positions)
-        else:
-            # Rendering: one pass of the rho head, then drop what early termination drops.
-            logits, geo_features = self.field.logits_and_features(positions)
-            keep = self._early_stop_mask(logits, ray_indices, num_rays, deltas)
-            ray_indices, deltas, t_mids, logits, geo_features = self._select(
-                keep, ray_indices, deltas, t_mids, logits, geo_features
-            )
+        # A no-grad pass of the rho head, in rounds, finds where each ray terminates (sample_selection); only the
+        # survivors are evaluated again, with autograd in training (the backward pass is the expensive part).
+        keep = select_samples(
+            self.field.logits, positions, ray_indices, num_rays, deltas, self.delta0,
+            early_stop_eps=self.config.early_stop_eps, min_weight=self.min_weight,
+        )
+        ray_indices, deltas, t_mids, positions = self._select(keep, ray_indices, deltas, t_mids, positions)
+        logits, geo_features = self.field.logits_and_features(positions)
         weights, transmittance = rendering.weights_from_logits_packed(
             logits, ray_indices, num_rays, deltas=deltas, delta0=self.delta0
         )
@@ -320,6 +328,8 @@ class PoroNerfactoModel(Model):
             geo_features, rays_d[ray_indices], camera_indices[ray_indices] if camera_indices is not None else None
         )
         background = self.background(num_rays, device)
+        if self.background_color == "last_sample":  # nerfacto's: the last surviving sample's colour, with gradient
+            background = rendering.last_sample_per_ray(torch.sigmoid(colour_logits), ray_indices, num_rays, background)
         rgb = rendering.composite_rgb(
             weights, torch.sigmoid(colour_logits), background, ray_indices=ray_indices, num_rays=num_rays,
             training=self.training,

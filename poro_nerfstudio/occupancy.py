@@ -168,6 +168,7 @@ class OccupancyGrid(nn.Module):
         self.register_buffer("aabbs", aabbs)
         self.register_buffer("occupancy", torch.zeros(levels, resolution, resolution, resolution))
         self.register_buffer("binaries", torch.ones(levels, resolution, resolution, resolution, dtype=torch.bool))
+        self.register_buffer("visible", torch.ones(levels, resolution, resolution, resolution, dtype=torch.bool))
         self._coarse_cache: Optional[Tuple[Tensor, Tuple[int, int], Tensor]] = None
 
     def extra_repr(self) -> str:
@@ -233,6 +234,70 @@ class OccupancyGrid(nn.Module):
     def occupancy_fraction(self) -> float:
         """The fraction of cells marked occupied, over all levels (for logging)."""
         return self.binaries.float().mean().item()
+
+    @torch.no_grad()
+    def mark_invisible_cells(
+        self,
+        camera_to_worlds: Float[Tensor, "num_cameras 3 4"],
+        intrinsics: Float[Tensor, "num_cameras 4"],
+        image_sizes: Float[Tensor, "num_cameras 2"],
+        chunk_size: int = 2**16,
+    ) -> None:
+        """Mark the cells that no camera sees as never occupied (nerfacc's ``mark_invisible_cells``, conservative).
+
+        A cell is visible when its bounding sphere (centre ``p``, radius ``r``: half the cell's diagonal) meets
+        some camera's frustum. In camera coordinates ``(x, y, -z)`` (OpenGL: the camera looks down ``-z``), with
+        ``z = -(R^T (p - o))_z`` the depth,
+
+        .. math::
+
+            z > -r, \\qquad -\\frac{r f_x}{z_+} \\le c_x + f_x \\frac{x}{z_+} \\le W + \\frac{r f_x}{z_+}
+            \\text{ (and the same in } y), \\qquad z_+ = \\max(z, r)
+
+        so a cell straddling an image border or the camera plane counts as visible. Invisible cells are never
+        evaluated by :meth:`update` and never occupied; training rays cannot reach them (they lie in no frustum), so
+        only novel views far outside the training cameras' frusta lose samples. Saved with checkpoints
+        (``visible`` buffer). Calling it again replaces the mask.
+
+        Args:
+            camera_to_worlds: OpenGL camera-to-world matrices (nerfstudio's ``Cameras.camera_to_worlds``).
+            intrinsics: ``(fx, fy, cx, cy)`` per camera, in pixels.
+            image_sizes: ``(width, height)`` per camera, in pixels.
+            chunk_size: cells per batch (memory is ``chunk_size x num_cameras`` floats, a few times).
+        """
+        c2w = camera_to_worlds.to(self.aabbs)
+        rot, origin = c2w[:, :3, :3], c2w[:, :3, 3]
+        fx, fy, cx, cy = (intrinsics.to(self.aabbs)[:, i] for i in range(4))
+        width, height = image_sizes.to(self.aabbs)[:, 0], image_sizes.to(self.aabbs)[:, 1]
+        res = self.resolution
+        idx = torch.arange(self.cells_per_level, device=self.aabbs.device)
+        ijk = torch.stack([idx // (res * res), (idx // res) % res, idx % res], dim=-1).to(self.aabbs.dtype)
+        visible = torch.zeros_like(self.visible)
+        for lvl in range(self.levels):
+            aabb = self.aabbs[lvl]
+            size = (aabb[3:] - aabb[:3]) / res
+            radius = 0.5 * float(size.norm())
+            flat = visible[lvl].reshape(-1)
+            for start in range(0, self.cells_per_level, chunk_size):
+                centres = aabb[:3] + (ijk[start : start + chunk_size] + 0.5) * size  # [m, 3]
+                local = torch.einsum("cji,mcj->mci", rot, centres[:, None, :] - origin[None])  # R^T (p - o)
+                depth = -local[..., 2]
+                zpos = depth.clamp(min=radius)
+                pad_x, pad_y = radius * fx / zpos, radius * fy / zpos
+                u = cx + fx * local[..., 0] / zpos
+                v = cy - fy * local[..., 1] / zpos
+                seen = (
+                    (depth > -radius)
+                    & (u >= -pad_x) & (u <= width + pad_x)
+                    & (v >= -pad_y) & (v <= height + pad_y)
+                )
+                flat[start : start + chunk_size] = seen.any(dim=1)
+        self.visible = visible
+        self.binaries = self.binaries & visible
+
+    def visible_fraction(self) -> float:
+        """The fraction of cells some training camera sees (1 until :meth:`mark_invisible_cells` runs)."""
+        return self.visible.float().mean().item()
 
     # -- coarse table for the marcher ---------------------------------------------------------------------------------
     def coarse_table(self) -> Bool[Tensor, "levels rc1 rc1 rc1"]:
@@ -401,12 +466,14 @@ class OccupancyGrid(nn.Module):
         cells = self.cells_per_level
         device = self.occupancy.device
         occupancy = self.occupancy.reshape(self.levels, cells)
+        all_visible = bool(self.visible.all())
         for lvl in range(self.levels):
+            visible = None if all_visible else torch.nonzero(self.visible[lvl].reshape(-1))[:, 0]
             if step < warmup_steps:
-                indices: Optional[Tensor] = None
-                count = cells
+                indices: Optional[Tensor] = visible
+                count = cells if visible is None else visible.shape[0]
             else:
-                indices = self._sample_uniform_and_occupied_cells(lvl, cells // 4)
+                indices = self._sample_uniform_and_occupied_cells(lvl, cells // 4, visible)
                 count = indices.shape[0]
             for start in range(0, count, chunk_size):
                 stop = min(start + chunk_size, count)
@@ -416,13 +483,20 @@ class OccupancyGrid(nn.Module):
                     idx = indices[start:stop]
                 rho = self._evaluate_cells(lvl, idx, rho_fn)
                 occupancy[lvl, idx] = torch.maximum(occupancy[lvl, idx] * ema_decay, rho)
-        threshold = torch.clamp(self.occupancy.mean(), max=occ_thre)
-        self.binaries = self.occupancy > threshold
+        mean = self.occupancy.mean() if all_visible else self.occupancy[self.visible].mean()
+        threshold = torch.clamp(mean, max=occ_thre)
+        self.binaries = (self.occupancy > threshold) & self.visible
 
-    def _sample_uniform_and_occupied_cells(self, lvl: int, n: int) -> Int[Tensor, "m"]:
-        """``n`` uniform cell draws plus the occupied cells (``n`` draws from them when there are more), unique."""
+    def _sample_uniform_and_occupied_cells(self, lvl: int, n: int, visible: Optional[Tensor] = None) -> Int[Tensor, "m"]:
+        """``n`` uniform cell draws (among ``visible`` cell indices when given) plus the occupied cells (``n`` draws
+        from them when there are more), unique."""
         device = self.occupancy.device
-        uniform = torch.randint(self.cells_per_level, (n,), device=device)
+        if visible is None:
+            uniform = torch.randint(self.cells_per_level, (n,), device=device)
+        elif visible.shape[0] == 0:
+            uniform = visible
+        else:
+            uniform = visible[torch.randint(visible.shape[0], (min(n, visible.shape[0]),), device=device)]
         occupied = torch.nonzero(self.binaries[lvl].reshape(-1))[:, 0]
         if occupied.shape[0] > n:
             occupied = occupied[torch.randint(occupied.shape[0], (n,), device=device)]

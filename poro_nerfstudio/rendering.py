@@ -738,6 +738,26 @@ def composite_rgb(
     return comp_rgb if training else comp_rgb.clamp(0.0, 1.0)
 
 
+def last_sample_per_ray(
+    values: Float[Tensor, "total_samples c"],
+    ray_indices: Int[Tensor, "total_samples"],
+    num_rays: int,
+    empty: Float[Tensor, "num_rays c"],
+) -> Float[Tensor, "num_rays c"]:
+    """Each ray's last packed sample's value, ``empty[r]`` for rays with none (nerfstudio's ``"last_sample"``
+    background, ``rgb[..., -1, :]``, in the packed layout). Differentiable in ``values``.
+
+    Example: ``ray_indices = [0, 0, 2]``, ``values = [[1], [2], [3]]``, 3 rays -> ``[[2], empty[1], [3]]``.
+    """
+    _check_packed(values[..., 0], ray_indices, num_rays)
+    counts = torch.bincount(ray_indices, minlength=num_rays)
+    last = (torch.cumsum(counts, 0) - 1).clamp(min=0)
+    if values.shape[0] == 0:
+        return empty.to(values.dtype).expand(num_rays, values.shape[-1])
+    picked = values.index_select(0, last.clamp(max=values.shape[0] - 1))
+    return torch.where((counts > 0)[:, None], picked, empty.to(values.dtype))
+
+
 def blend_background(
     image: Union[Float[Tensor, "*bs 3"], Float[Tensor, "*bs 4"]], background: BackgroundColor
 ) -> Float[Tensor, "*bs 3"]:

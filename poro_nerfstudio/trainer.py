@@ -15,10 +15,11 @@
 from __future__ import annotations
 
 import functools
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Type
+from typing import Any, Optional, Type
 
 import numpy as np
 import torch
@@ -78,10 +79,48 @@ class PoroTrainerConfig(TrainerConfig):
     """nerfstudio's TrainerConfig, with a Trainer that falls back to the CPU and checkpoints safely."""
 
     _target: Type = field(default_factory=lambda: PoroTrainer)
+    train_epochs: Optional[float] = 2.0
+    """Training length as passes over the training pixels: ``iterations = min(max_num_iterations,
+    max(min_num_iterations, ceil(train_epochs * pixels / rays_per_batch)))``, fixed once the data is loaded.
+    None: exactly ``max_num_iterations``. See :func:`auto_iterations`."""
+    min_num_iterations: int = 1000
+    """Floor of the automatic length (the bundled 100x100 scene passes 30 dB by then)."""
+
+
+def auto_iterations(pixels: int, rays_per_batch: int, epochs: Optional[float], min_iterations: int,
+                    max_iterations: int) -> int:
+    """Training iterations for a data set of ``pixels`` training pixels (see ``PoroTrainerConfig.train_epochs``).
+
+    Example: the bundled scene (50 views of 100x100 = 500,000 pixels) at 2048 rays and 2 epochs needs 489
+    iterations, raised to the floor of 1000; horns (54 views of 504x378 = 10.3 M pixels) needs 10,048, capped
+    by ``max_num_iterations`` (poro-nerfacto's default 6000). A ``max_num_iterations`` below the floor wins.
+    """
+    if epochs is None:
+        return max_iterations
+    wanted = math.ceil(epochs * pixels / max(1, rays_per_batch))
+    return min(max_iterations, max(min_iterations, wanted))
 
 
 class PoroTrainer(Trainer):
     """See the module docstring."""
+
+    def setup_optimizers(self):
+        # Called by Trainer.setup right after the pipeline (and so the data) is built, before the writer and the
+        # training loop read max_num_iterations: the one place to fix the length from the data.
+        cfg = self.config
+        if isinstance(cfg, PoroTrainerConfig) and cfg.train_epochs is not None:
+            dataset = self.pipeline.datamanager.train_dataset
+            pixels = int((dataset.cameras.width * dataset.cameras.height).sum())
+            rays = self.pipeline.datamanager.config.train_num_rays_per_batch
+            chosen = auto_iterations(pixels, rays, cfg.train_epochs, cfg.min_num_iterations, cfg.max_num_iterations)
+            if chosen != cfg.max_num_iterations:
+                CONSOLE.print(
+                    f"Training for {chosen} iterations: {cfg.train_epochs:g} passes over {pixels:,} training pixels "
+                    f"at {rays} rays per batch, within [{cfg.min_num_iterations}, {cfg.max_num_iterations}] "
+                    "(--train-epochs, --min-num-iterations, --max-num-iterations)."
+                )
+            cfg.max_num_iterations = chosen
+        return super().setup_optimizers()
 
     def __init__(self, config: TrainerConfig, local_rank: int = 0, world_size: int = 1) -> None:
         if config.machine.device_type == "cuda" and not torch.cuda.is_available():

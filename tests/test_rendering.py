@@ -41,6 +41,7 @@ from poro_nerfstudio.rendering import (
     exclusive_cumsum_packed,
     expected_depth,
     get_background_color,
+    last_sample_per_ray,
     median_depth,
     reference_exclusive_cumsum_packed,
     reference_weights_from_logits,
@@ -822,3 +823,40 @@ def test_module_import_is_light():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False" and out.stderr == ""
     assert rendering.__doc__ and ".. math::" in rendering.__doc__
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# "last_sample" background in the packed layout
+
+
+@pytest.mark.parametrize("training", [True, False])
+def test_last_sample_background_packed_matches_nerfstudio_batched(training):
+    """composite over last_sample_per_ray == nerfstudio's RGBRenderer("last_sample") on the same rays, batched."""
+    g = torch.Generator().manual_seed(21)
+    weights, _ = weights_from_logits(torch.randn(16, 24, generator=g) * 3)
+    rgb = torch.rand(16, 24, 3, generator=g)
+    expected = _ns_renderer("last_sample", training)(rgb=rgb, weights=weights[..., None])
+    ray_indices = torch.arange(16).repeat_interleave(24)
+    background = last_sample_per_ray(rgb.reshape(-1, 3), ray_indices, 16, torch.zeros(16, 3))
+    ours = composite_rgb(weights.reshape(-1), rgb.reshape(-1, 3), background, ray_indices, 16, training=training)
+    torch.testing.assert_close(ours, expected, rtol=0, atol=1e-6)
+
+
+def test_last_sample_per_ray_matches_a_loop_with_empty_rays():
+    g = torch.Generator().manual_seed(22)
+    counts = torch.tensor([3, 0, 1, 0, 5, 2])
+    ray_indices = torch.arange(6).repeat_interleave(counts)
+    values = torch.rand(int(counts.sum()), 3, generator=g, requires_grad=True)
+    empty = torch.full((6, 3), -1.0)
+    out = last_sample_per_ray(values, ray_indices, 6, empty)
+    for r in range(6):
+        mine = (ray_indices == r).nonzero()[:, 0]
+        expected = values[mine[-1]] if len(mine) else empty[r]
+        assert torch.equal(out[r], expected), r
+    out.sum().backward()  # the gradient reaches exactly the last sample of each non-empty ray
+    last = torch.tensor([2, 3, 8, 10])
+    expected_grad = torch.zeros_like(values)
+    expected_grad[last] = 1.0
+    assert torch.equal(values.grad, expected_grad)
+    none = last_sample_per_ray(torch.zeros(0, 3), torch.zeros(0, dtype=torch.long), 4, torch.ones(3))
+    assert torch.equal(none, torch.ones(4, 3))

@@ -90,3 +90,28 @@ def test_training_stops_on_nan_and_writes_no_bad_checkpoint(tmp_path: Path, monk
     assert not torch.equal(before, trainer.pipeline.model.field.encoding.table), "steps 0 and 1 did train"
     trainer.save_checkpoint(2)  # e.g. an exit handler: refused, the state is marked bad
     assert sorted(p.name for p in trainer.checkpoint_dir.glob("*.ckpt")) == saved
+
+
+def test_auto_iterations_rule():
+    from poro_nerfstudio.trainer import auto_iterations
+
+    assert auto_iterations(50 * 100 * 100, 2048, 2.0, 1000, 6000) == 1000  # bundled scene: the floor
+    assert auto_iterations(100 * 200 * 200, 2048, 2.0, 1000, 6000) == 3907  # lego_200: ceil(2 * 4e6 / 2048)
+    assert auto_iterations(54 * 504 * 378, 2048, 2.0, 1000, 6000) == 6000  # horns: the cap
+    assert auto_iterations(54 * 504 * 378, 2048, 2.0, 1000, 12) == 12  # an explicit small cap wins over the floor
+    assert auto_iterations(10, 2048, None, 1000, 777) == 777  # None: exactly max_num_iterations
+
+
+def test_ns_train_default_length_follows_the_data(tmp_path):
+    """The registered method's defaults give the bundled scene 1000 iterations (its README numbers) through setup."""
+    import copy
+    from importlib.metadata import entry_points
+
+    (ep,) = [e for e in entry_points(group="nerfstudio.method_configs") if e.name == "poro-nerfacto"]
+    config = copy.deepcopy(ep.load().config)
+    config.output_dir = tmp_path
+    config.vis = "tensorboard"
+    config.machine.device_type = "cpu"
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    assert trainer.config.max_num_iterations == 1000

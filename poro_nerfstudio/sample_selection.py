@@ -1,0 +1,116 @@
+"""Which marched samples the field evaluates: a no-grad pass in rounds that stops at each ray's termination.
+
+The marcher emits every sample in an occupied cell, including those behind the first surface, which the grid cannot
+carve (no training ray reaches them, so their rho never falls). Of those samples only a prefix of each ray matters:
+
+.. math::
+
+    \\text{keep}_i \\iff T_i \\ge \\varepsilon_{stop} \\ \\wedge\\ w_i \\ge w_{min}, \\qquad
+    T_i = \\exp\\Big(-\\sum_{j<i} \\tau_j\\Big), \\quad w_i = T_i (1 - e^{-\\tau_i})
+
+(``tau`` from the porosity logits, :func:`poro_nerfstudio.rendering.tau_from_logits`). :func:`select_samples`
+computes this mask without evaluating the logits of samples after a ray's termination: round ``r`` evaluates the
+next ``first_round * 2^r`` samples of each ray still alive (``sum tau < -log eps_stop`` so far, samples left), so a
+ray that terminates after ``m`` samples costs fewer than ``2 m + first_round`` evaluations instead of all of its
+samples. A sample after termination has ``T_i < eps_stop`` whatever its logit, so the mask equals the one computed
+from every logit (:func:`reference_select_samples`), up to float rounding of the partial sums.
+
+Where it breaks: with ``early_stop_eps = 0`` no ray terminates and every sample is evaluated (in rounds, at a little
+more cost than one pass). ``w_min > 0`` drops samples that matter little to their pixel (at most
+``w_min`` times the number dropped, per ray): that bias is the price of the speed, as nerfacc's ``alpha_thre``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable, Optional
+
+import torch
+from jaxtyping import Bool, Float, Int
+from torch import Tensor
+
+from poro_nerfstudio.rendering import tau_from_logits, weights_from_logits_packed
+
+LogitsFn = Callable[[Float[Tensor, "n 3"]], Float[Tensor, "n"]]
+
+
+def _final_mask(logits, ray_indices, num_rays, deltas, delta0, early_stop_eps, min_weight) -> Tensor:
+    weights, transmittance = weights_from_logits_packed(logits, ray_indices, num_rays, deltas=deltas, delta0=delta0)
+    keep = transmittance >= early_stop_eps
+    if min_weight > 0:
+        keep &= weights >= min_weight
+    return keep
+
+
+@torch.no_grad()
+def select_samples(
+    logits_fn: LogitsFn,
+    positions: Float[Tensor, "total_samples 3"],
+    ray_indices: Int[Tensor, "total_samples"],
+    num_rays: int,
+    deltas: Float[Tensor, "total_samples"],
+    delta0: float,
+    early_stop_eps: float = 1e-4,
+    min_weight: float = 0.0,
+    first_round: int = 32,
+) -> Optional[Bool[Tensor, "total_samples"]]:
+    """The samples to keep (see the module docstring), or None to keep all (no criterion, or no samples).
+
+    Args:
+        logits_fn: positions [m, 3] -> porosity logits [m] (the field's rho head), called under no_grad.
+        positions, ray_indices, deltas: the packed samples, sorted by ray (the marcher's output).
+        num_rays, delta0: as for :func:`poro_nerfstudio.rendering.weights_from_logits_packed`.
+        early_stop_eps: drop samples whose transmittance is below this (0: no termination).
+        min_weight: drop samples whose weight is below this (0: keep them).
+        first_round: samples per ray in the first round; each round doubles it.
+
+    Example: a ray of 1,000 samples whose first 10 are opaque terminates in round 0 (32 evaluations, not 1,000).
+    """
+    total = positions.shape[0]
+    if total == 0 or (early_stop_eps <= 0 and min_weight <= 0):
+        return None
+    counts = torch.bincount(ray_indices, minlength=num_rays)
+    rank = torch.arange(total, device=positions.device) - (torch.cumsum(counts, 0) - counts).index_select(0, ray_indices)
+    stop_tau = -math.log(early_stop_eps) if early_stop_eps > 0 else math.inf
+    logits = torch.empty(total, dtype=positions.dtype, device=positions.device)
+    evaluated = torch.zeros(total, dtype=torch.bool, device=positions.device)
+    tau_sum = torch.zeros(num_rays, dtype=positions.dtype, device=positions.device)
+    alive = counts > 0
+    lo, size = 0, first_round
+    while True:
+        chosen = torch.nonzero((rank >= lo) & (rank < lo + size) & alive.index_select(0, ray_indices))[:, 0]
+        if chosen.numel() == 0:
+            break
+        a = logits_fn(positions.index_select(0, chosen)).reshape(-1).to(logits.dtype)
+        logits[chosen] = a
+        evaluated[chosen] = True
+        tau_sum.index_add_(0, ray_indices.index_select(0, chosen), tau_from_logits(a, deltas.index_select(0, chosen), delta0))
+        lo += size
+        size *= 2
+        alive &= (tau_sum < stop_tau) & (counts > lo)
+    # The evaluated samples are a prefix of each ray, so their transmittance is exact on the subset.
+    idx = torch.nonzero(evaluated)[:, 0]
+    keep = torch.zeros(total, dtype=torch.bool, device=positions.device)
+    keep[idx] = _final_mask(
+        logits.index_select(0, idx), ray_indices.index_select(0, idx), num_rays, deltas.index_select(0, idx), delta0,
+        early_stop_eps, min_weight,
+    )
+    return keep
+
+
+@torch.no_grad()
+def reference_select_samples(
+    logits_fn: LogitsFn,
+    positions: Float[Tensor, "total_samples 3"],
+    ray_indices: Int[Tensor, "total_samples"],
+    num_rays: int,
+    deltas: Float[Tensor, "total_samples"],
+    delta0: float,
+    early_stop_eps: float = 1e-4,
+    min_weight: float = 0.0,
+) -> Optional[Bool[Tensor, "total_samples"]]:
+    """Twin of :func:`select_samples` that evaluates every sample's logit in one pass."""
+    if positions.shape[0] == 0 or (early_stop_eps <= 0 and min_weight <= 0):
+        return None
+    logits = logits_fn(positions).reshape(-1)
+    return _final_mask(logits, ray_indices, num_rays, deltas, delta0, early_stop_eps, min_weight)
