@@ -192,10 +192,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         help="reuse nerfacto and nerfacto-tuned rows from this CSV (e.g. the committed "
                              "benchmarks/results/scoreboard.csv) for runs with no folder in --runs-dir, when it has "
                              "every requested point: re-runs poro-nerfacto without the baselines' hours of training")
+    parser.add_argument("--prefix", default=None,
+                        help="output file prefix (default: scoreboard, or scoreboard_quick with --quick)")
     args = parser.parse_args(argv)
     harness.quiet_warnings()
     baselines = harness.baseline_rows_from_csv(args.baseline_rows) if args.baseline_rows else None
-    prefix = "scoreboard_quick" if args.quick else "scoreboard"
+    prefix = args.prefix or ("scoreboard_quick" if args.quick else "scoreboard")
     methods = args.methods or (harness.METHODS if args.quick else DEFAULT_METHODS)
     specs = harness.specs_from_args(args, methods, DEFAULT_SCENES, DEFAULT_METHOD_POINTS, DEFAULT_METHOD_VIEWS)
     facts = harness.machine_facts()

@@ -31,7 +31,7 @@ from nerfstudio.field_components.spatial_distortions import SceneContraction
 from nerfstudio.models.base_model import Model, ModelConfig
 from nerfstudio.utils import colormaps
 
-from poro_nerfstudio import host_memory, losses, rendering
+from poro_nerfstudio import host_memory, losses, regularizers, rendering
 from poro_nerfstudio.data import SCENE_BOUNDED_KEY
 from poro_nerfstudio.field import PoroField, initial_logit
 from poro_nerfstudio.occupancy import OccupancyGrid, march_rays, ray_aabb_intersect
@@ -43,7 +43,28 @@ USEFUL_WEIGHT = 1e-4  # a sample "counts" when its weight is above this: the sam
 
 @dataclass
 class PoroNerfactoModelConfig(ModelConfig):
-    """poro-nerfacto: a hash-grid porosity field, an occupancy grid and a log-space porosity renderer."""
+    """poro-nerfacto: a hash-grid porosity field, an occupancy grid and a log-space porosity renderer.
+
+    Per-scene defaults. Fields left at ``None`` (or ``"auto"``) follow the data: a scene is *bounded* when every
+    training camera lies outside the scene box (object-centric synthetic captures such as Blender's), *unbounded*
+    otherwise (real captures, which nerfstudio's parsers scale so that the cameras fill the box):
+
+    ================================  ===================  ====================  ==========================================
+    field                             bounded              unbounded             chosen by
+    ================================  ===================  ====================  ==========================================
+    contraction (``bounded``)         off                  nerfacto's (inf norm) the data's extent
+    ``grid_levels``                   1                    4 (box x 8)           nerfacc's cascade for unbounded scenes
+    ``cone_angle``                    0                    1/256                 instant-ngp
+    visible cells only                no                   yes                   nerfacc's ``mark_invisible_cells``
+    ``background_color``              white                random (per ray)      Blender's white composite; real images
+                                                                                 have no background (docs/real_captures.md)
+    ``min_weight``                    0                    1e-3                  docs/real_captures.md (horns)
+    ``distortion_loss_mult``          0                    0.002                 nerfacto's value
+    appearance codes, pose refinement off                  on (SO3xR3)           nerfacto's real-capture defaults
+    ================================  ===================  ====================  ==========================================
+
+    The training length follows the data too (``PoroTrainerConfig.train_epochs``).
+    """
 
     _target: Type = field(default_factory=lambda: PoroNerfactoModel)
     enable_collider: bool = False
@@ -126,6 +147,10 @@ class PoroNerfactoModelConfig(ModelConfig):
     (:mod:`poro_nerfstudio.sample_selection`). None: 0 for bounded scenes, 1e-3 for unbounded ones."""
     early_stop_eps: float = 1e-4
     """Drop the samples after a ray's transmittance falls below this (nerfacc's early-stop value). 0 disables it."""
+    distortion_loss_mult: Optional[float] = None
+    """Weight of mip-NeRF 360's distortion loss on the composited samples (:mod:`poro_nerfstudio.regularizers`),
+    which gathers each ray's weight into a short interval (no fog, fewer samples before termination). None: 0 for
+    bounded scenes, 0.002 for unbounded ones (nerfacto's value)."""
     # -- host
     retain_freed_memory: bool = True
     """Keep freed host memory in the process for the next step instead of returning it to the OS (glibc only; see
@@ -193,6 +218,9 @@ class PoroNerfactoModel(Model):
         diagonal = float((aabb[1] - aabb[0]).norm())
         self.delta0 = cfg.delta0 if cfg.delta0 is not None else diagonal / 512
         self.cone_angle = cfg.cone_angle if cfg.cone_angle is not None else (0.0 if self.bounded else 1.0 / 256)
+        self.distortion_loss_mult = (
+            cfg.distortion_loss_mult if cfg.distortion_loss_mult is not None else (0.0 if self.bounded else 2e-3)
+        )
         self.min_weight = cfg.min_weight if cfg.min_weight is not None else (0.0 if self.bounded else 1e-3)
         self.background_color = cfg.background_color
         if self.background_color == "auto":
@@ -319,7 +347,9 @@ class PoroNerfactoModel(Model):
             self.field.logits, positions, ray_indices, num_rays, deltas, self.delta0,
             early_stop_eps=self.config.early_stop_eps, min_weight=self.min_weight,
         )
-        ray_indices, deltas, t_mids, positions = self._select(keep, ray_indices, deltas, t_mids, positions)
+        ray_indices, deltas, t_mids, positions, t_starts, t_ends = self._select(
+            keep, ray_indices, deltas, t_mids, positions, t_starts, t_ends
+        )
         logits, geo_features = self.field.logits_and_features(positions)
         weights, transmittance = rendering.weights_from_logits_packed(
             logits, ray_indices, num_rays, deltas=deltas, delta0=self.delta0
@@ -363,6 +393,9 @@ class PoroNerfactoModel(Model):
                 "num_rays": num_rays,
                 "background": background,
                 "num_marched": num_marched,
+                "weights": weights,
+                "t_starts": t_starts,
+                "t_ends": t_ends,
             },
         }
         return outputs
@@ -403,6 +436,13 @@ class PoroNerfactoModel(Model):
                 eps=self.config.mle_eps,
             )
             loss_dict = {"mle_loss": per_ray.mean()}
+        if self.training and self.distortion_loss_mult > 0:
+            spacing = lambda t: regularizers.piecewise_spacing(t, self.config.near_plane, self.config.far_plane)  # noqa: E731
+            per_ray = regularizers.distortion_loss_packed(
+                samples["weights"], spacing(samples["t_starts"]), spacing(samples["t_ends"]), samples["ray_indices"],
+                samples["num_rays"],
+            )
+            loss_dict["distortion_loss"] = self.distortion_loss_mult * per_ray.mean()
         if self.training:
             self.camera_optimizer.get_loss_dict(loss_dict)
         return loss_dict

@@ -156,3 +156,31 @@ def test_uniform_sampling_does_not_touch_the_grid():
         callback.run_callback_at_location(step, callback.where_to_run[0])
     after = model.occupancy_grid.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before)
+
+
+@pytest.mark.parametrize("bounded", [True, False])
+def test_per_scene_defaults(bounded):
+    """What the config docstring's table promises, resolved from the data's bounded flag."""
+    scene_box = SceneBox(aabb=torch.tensor([[-1.0] * 3, [1.0] * 3]))
+    model = PoroNerfactoModelConfig().setup(scene_box=scene_box, num_train_data=4, metadata={SCENE_BOUNDED_KEY: bounded})
+    expected = (
+        dict(background_color="white", min_weight=0.0, distortion_loss_mult=0.0, cone_angle=0.0, levels=1)
+        if bounded
+        else dict(background_color="random", min_weight=1e-3, distortion_loss_mult=2e-3, cone_angle=1 / 256, levels=4)
+    )
+    got = dict(background_color=model.background_color, min_weight=model.min_weight,
+               distortion_loss_mult=model.distortion_loss_mult, cone_angle=model.cone_angle,
+               levels=model.occupancy_grid.levels)  # fmt: skip
+    assert got == expected
+    assert (model.field.spatial_distortion is None) == bounded
+    assert (model.field.embedding_appearance is None) == bounded
+
+
+def test_random_background_trains_and_renders_black():
+    """'random': one fresh colour per ray in training (prediction and target), black in evaluation."""
+    model = make_model(BallField(), background_color="random")
+    model.train()
+    a, b = model.background(5, torch.device("cpu")), model.background(5, torch.device("cpu"))
+    assert a.shape == (5, 3) and not torch.equal(a, b) and ((a >= 0) & (a <= 1)).all()
+    model.eval()
+    assert torch.equal(model.background(5, torch.device("cpu")), torch.zeros(5, 3))
