@@ -37,7 +37,7 @@ from poro_nerfstudio.field import PoroField, initial_logit
 from poro_nerfstudio.occupancy import OccupancyGrid, march_rays, ray_aabb_intersect
 from poro_nerfstudio.sample_selection import select_samples
 
-BACKGROUNDS = ("auto", "white", "black", "random", "last_sample")
+BACKGROUNDS = ("white", "black", "random", "last_sample")
 USEFUL_WEIGHT = 1e-4  # a sample "counts" when its weight is above this: the same as nerfacc's early-stop transmittance
 
 
@@ -55,11 +55,7 @@ class PoroNerfactoModelConfig(ModelConfig):
     contraction (``bounded``)         off                  nerfacto's (inf norm) the data's extent
     ``grid_levels``                   1                    4 (box x 8)           nerfacc's cascade for unbounded scenes
     ``cone_angle``                    0                    1/256                 instant-ngp
-    visible cells only                no                   yes                   nerfacc's ``mark_invisible_cells``
-    ``background_color``              white                random (per ray)      Blender's white composite; real images
-                                                                                 have no background (docs/real_captures.md)
-    ``min_weight``                    0                    1e-3                  docs/real_captures.md (horns)
-    ``distortion_loss_mult``          0                    0.002                 nerfacto's value
+    visible cells only                no                   yes                   grid update 2.7 s -> 0.17 s (horns)
     appearance codes, pose refinement off                  on (SO3xR3)           nerfacto's real-capture defaults
     ================================  ===================  ====================  ==========================================
 
@@ -78,11 +74,12 @@ class PoroNerfactoModelConfig(ModelConfig):
     """No sample closer to the camera than this (world units)."""
     far_plane: float = 1000.0
     """No sample farther than this (world units); unbounded scenes are also limited by the grid's outer cascade."""
-    background_color: Literal["auto", "white", "black", "random", "last_sample"] = "auto"
+    background_color: Literal["white", "black", "random", "last_sample"] = "white"
     """Colour a ray shows when it escapes, with nerfstudio's semantics ("random": a random colour per ray in
     training, black in evaluation; "last_sample": the colour of the ray's last sample, as nerfacto on real data).
-    auto: "white" for bounded scenes (Blender data composites its RGBA images on white), "last_sample" for
-    unbounded ones (a real capture has no background colour: what a ray shows beyond the grid is scene)."""
+    Blender data composites its RGBA images on white, so "white" matches it. On real captures "random" makes every
+    ray opaque and 6x faster to train, but it learnt a wall near the cameras that does not generalise (test PSNR
+    10.9 dB against 19.8 on a training view of horns): see docs/real_captures.md before changing this default."""
     bounded: Optional[bool] = None
     """Bounded scene (no contraction, one grid level, uniform steps). None: follow the data, i.e. bounded when every
     training camera lies outside the scene box (object-centric captures such as Blender's)."""
@@ -142,15 +139,16 @@ class PoroNerfactoModelConfig(ModelConfig):
     update, so updating 4x as often carves out empty space sooner, which matters on a CPU, where the first steps
     with a dense grid are slow (lego_200, equal time: +1.9 dB at 30 s, +0.4 dB at 600 s;
     benchmarks/results/warmup.md)."""
-    min_weight: Optional[float] = None
+    min_weight: float = 0.0
     """Drop samples whose compositing weight, from the no-grad pass, is below this, in training and rendering alike
-    (:mod:`poro_nerfstudio.sample_selection`). None: 0 for bounded scenes, 1e-3 for unbounded ones."""
+    (:mod:`poro_nerfstudio.sample_selection`); 0 keeps them. 1e-3 with ``background_color random`` is the fast
+    real-capture setting of docs/real_captures.md, which does not generalise yet."""
     early_stop_eps: float = 1e-4
     """Drop the samples after a ray's transmittance falls below this (nerfacc's early-stop value). 0 disables it."""
-    distortion_loss_mult: Optional[float] = None
+    distortion_loss_mult: float = 0.0
     """Weight of mip-NeRF 360's distortion loss on the composited samples (:mod:`poro_nerfstudio.regularizers`),
-    which gathers each ray's weight into a short interval (no fog, fewer samples before termination). None: 0 for
-    bounded scenes, 0.002 for unbounded ones (nerfacto's value)."""
+    which gathers each ray's weight into a short interval. 0: off. nerfacto uses 0.002; on dtu_scan65 it lowered
+    the evaluated samples per ray by ~5% at 100-150 steps, at the same training PSNR (docs/real_captures.md)."""
     # -- host
     retain_freed_memory: bool = True
     """Keep freed host memory in the process for the next step instead of returning it to the OS (glibc only; see
@@ -188,7 +186,7 @@ class PoroNerfactoModelConfig(ModelConfig):
             raise ValueError(f"--pipeline.model.mle-eps must be in (0, 0.5), got {self.mle_eps}; try 1e-3.")
         if not 0 < self.init_accumulation < 1:
             raise ValueError(f"--pipeline.model.init-accumulation must be in (0, 1), got {self.init_accumulation}.")
-        if self.min_weight is not None and not 0 <= self.min_weight < 1:
+        if not 0 <= self.min_weight < 1:
             raise ValueError(f"--pipeline.model.min-weight must be in [0, 1), got {self.min_weight}; try 1e-3.")
         if not 0 <= self.early_stop_eps < 1:
             raise ValueError(f"--pipeline.model.early-stop-eps must be in [0, 1), got {self.early_stop_eps}.")
@@ -218,13 +216,11 @@ class PoroNerfactoModel(Model):
         diagonal = float((aabb[1] - aabb[0]).norm())
         self.delta0 = cfg.delta0 if cfg.delta0 is not None else diagonal / 512
         self.cone_angle = cfg.cone_angle if cfg.cone_angle is not None else (0.0 if self.bounded else 1.0 / 256)
-        self.distortion_loss_mult = (
-            cfg.distortion_loss_mult if cfg.distortion_loss_mult is not None else (0.0 if self.bounded else 2e-3)
-        )
-        self.min_weight = cfg.min_weight if cfg.min_weight is not None else (0.0 if self.bounded else 1e-3)
+        self.distortion_loss_mult = cfg.distortion_loss_mult
+        if self.distortion_loss_mult < 0:
+            raise ValueError(f"--pipeline.model.distortion-loss-mult must be >= 0, got {self.distortion_loss_mult}.")
+        self.min_weight = cfg.min_weight
         self.background_color = cfg.background_color
-        if self.background_color == "auto":
-            self.background_color = "white" if self.bounded else "random"
         use_appearance = cfg.use_appearance_embedding if cfg.use_appearance_embedding is not None else not self.bounded
         camera_mode = cfg.camera_optimizer_mode
         if camera_mode == "auto":

@@ -148,7 +148,7 @@ def test_missing_data_folder_is_a_clear_error(tmp_path: Path):
     proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert proc.returncode != 0
     text = proc.stdout + proc.stderr
-    assert f"--data {missing} is not a folder" in flat(text)
+    assert f"--data {missing} is neither a folder nor a transforms .json file" in flat(text)
 
 
 @pytest.mark.parametrize(

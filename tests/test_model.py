@@ -166,7 +166,7 @@ def test_per_scene_defaults(bounded):
     expected = (
         dict(background_color="white", min_weight=0.0, distortion_loss_mult=0.0, cone_angle=0.0, levels=1)
         if bounded
-        else dict(background_color="random", min_weight=1e-3, distortion_loss_mult=2e-3, cone_angle=1 / 256, levels=4)
+        else dict(background_color="white", min_weight=0.0, distortion_loss_mult=0.0, cone_angle=1 / 256, levels=4)
     )
     got = dict(background_color=model.background_color, min_weight=model.min_weight,
                distortion_loss_mult=model.distortion_loss_mult, cone_angle=model.cone_angle,

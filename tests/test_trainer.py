@@ -58,7 +58,9 @@ def test_check_finite_names_the_step_and_the_tensor():
 def test_training_stops_on_nan_and_writes_no_bad_checkpoint(tmp_path: Path, monkeypatch):
     from nerfstudio.plugins.registry import discover_methods
 
-    config = discover_methods()[0]["poro-nerfacto"]
+    import copy
+
+    config = copy.deepcopy(discover_methods()[0]["poro-nerfacto"])  # never mutate the registered config
     config.output_dir = tmp_path
     config.timestamp = "run"
     config.vis = "tensorboard"
