@@ -126,6 +126,9 @@ class PoroNerfactoModelConfig(ModelConfig):
     grid_resolution: int = 64
     """Occupancy grid cells per side and level. 64 (not nerfacc's 128): a warm-up update evaluates every cell, which
     costs 8x more at 128^3 on a CPU; at 64 a cell is about 4.6 delta0 wide on the Blender box."""
+    mark_invisible_cells: bool = True
+    """Unbounded scenes: mark the occupancy-grid cells no training camera sees as empty, never evaluated
+    (:meth:`OccupancyGrid.mark_invisible_cells`); cuts horns' first grid update from 2.7 s to 0.17 s."""
     grid_levels: Optional[int] = None
     """Cascaded occupancy-grid levels. None: 1 for bounded scenes, 4 for unbounded ones."""
     occ_thre: float = 0.01
@@ -283,7 +286,7 @@ class PoroNerfactoModel(Model):
                 n=self.config.occ_update_every,
             )
 
-        if self.config.skip_empty_space and not self.bounded:
+        if self.config.skip_empty_space and not self.bounded and self.config.mark_invisible_cells:
             cameras = training_callback_attributes.pipeline.datamanager.train_dataset.cameras
             self.occupancy_grid.mark_invisible_cells(
                 cameras.camera_to_worlds,
