@@ -55,7 +55,6 @@ class PoroNerfactoModelConfig(ModelConfig):
     contraction (``bounded``)         off                  nerfacto's (inf norm) the data's extent
     ``grid_levels``                   1                    4 (box x 8)           nerfacc's cascade for unbounded scenes
     ``cone_angle``                    0                    1/256                 instant-ngp
-    visible cells only                no                   yes                   grid update 2.7 s -> 0.17 s (horns)
     appearance codes, pose refinement off                  on (SO3xR3)           nerfacto's real-capture defaults
     ================================  ===================  ====================  ==========================================
 
@@ -126,9 +125,11 @@ class PoroNerfactoModelConfig(ModelConfig):
     grid_resolution: int = 64
     """Occupancy grid cells per side and level. 64 (not nerfacc's 128): a warm-up update evaluates every cell, which
     costs 8x more at 128^3 on a CPU; at 64 a cell is about 4.6 delta0 wide on the Blender box."""
-    mark_invisible_cells: bool = True
+    mark_invisible_cells: bool = False
     """Unbounded scenes: mark the occupancy-grid cells no training camera sees as empty, never evaluated
-    (:meth:`OccupancyGrid.mark_invisible_cells`); cuts horns' first grid update from 2.7 s to 0.17 s."""
+    (:meth:`OccupancyGrid.mark_invisible_cells`). Off: on horns at 600 s it gave 10.37 dB on 2 test views against
+    15.04 dB without (1,489 vs 552 rays/s, 71 vs 231 samples per ray; docs/real_captures.md); the grid's threshold,
+    clamped to the mean occupancy of the visible cells only, then carves too early."""
     grid_levels: Optional[int] = None
     """Cascaded occupancy-grid levels. None: 1 for bounded scenes, 4 for unbounded ones."""
     occ_thre: float = 0.01
