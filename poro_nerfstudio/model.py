@@ -192,6 +192,8 @@ class PoroNerfactoModelConfig(ModelConfig):
             raise ValueError(f"--pipeline.model.init-accumulation must be in (0, 1), got {self.init_accumulation}.")
         if not 0 <= self.min_weight < 1:
             raise ValueError(f"--pipeline.model.min-weight must be in [0, 1), got {self.min_weight}; try 1e-3.")
+        if not self.distortion_loss_mult >= 0:
+            raise ValueError(f"--pipeline.model.distortion-loss-mult must be >= 0, got {self.distortion_loss_mult}.")
         if not 0 <= self.early_stop_eps < 1:
             raise ValueError(f"--pipeline.model.early-stop-eps must be in [0, 1), got {self.early_stop_eps}.")
         if self.occ_update_every < 1 or self.grid_resolution < 1:
@@ -220,11 +222,6 @@ class PoroNerfactoModel(Model):
         diagonal = float((aabb[1] - aabb[0]).norm())
         self.delta0 = cfg.delta0 if cfg.delta0 is not None else diagonal / 512
         self.cone_angle = cfg.cone_angle if cfg.cone_angle is not None else (0.0 if self.bounded else 1.0 / 256)
-        self.distortion_loss_mult = cfg.distortion_loss_mult
-        if self.distortion_loss_mult < 0:
-            raise ValueError(f"--pipeline.model.distortion-loss-mult must be >= 0, got {self.distortion_loss_mult}.")
-        self.min_weight = cfg.min_weight
-        self.background_color = cfg.background_color
         use_appearance = cfg.use_appearance_embedding if cfg.use_appearance_embedding is not None else not self.bounded
         camera_mode = cfg.camera_optimizer_mode
         if camera_mode == "auto":
@@ -304,7 +301,7 @@ class PoroNerfactoModel(Model):
 
     def background(self, num_rays: int, device: torch.device) -> Float[Tensor, "num_rays 3"]:
         """The background each ray shows when it escapes (nerfstudio's semantics for "random")."""
-        bg = self.background_color
+        bg = self.config.background_color
         if bg == "random" and self.training:
             # One colour per ray, used for the prediction and the target alike: nerfstudio's "random" semantics
             # (blend_background_for_loss_computation) written as an ordinary per-ray background tensor.
@@ -345,7 +342,7 @@ class PoroNerfactoModel(Model):
         # survivors are evaluated again, with autograd in training (the backward pass is the expensive part).
         keep = select_samples(
             self.field.logits, positions, ray_indices, num_rays, deltas, self.delta0,
-            early_stop_eps=self.config.early_stop_eps, min_weight=self.min_weight,
+            early_stop_eps=self.config.early_stop_eps, min_weight=self.config.min_weight,
         )
         ray_indices, deltas, t_mids, positions, t_starts, t_ends = self._select(
             keep, ray_indices, deltas, t_mids, positions, t_starts, t_ends
@@ -358,7 +355,7 @@ class PoroNerfactoModel(Model):
             geo_features, rays_d[ray_indices], camera_indices[ray_indices] if camera_indices is not None else None
         )
         background = self.background(num_rays, device)
-        if self.background_color == "last_sample":  # nerfacto's: the last surviving sample's colour, with gradient
+        if self.config.background_color == "last_sample":  # nerfacto's: the last surviving sample's colour, with gradient
             background = rendering.last_sample_per_ray(torch.sigmoid(colour_logits), ray_indices, num_rays, background)
         rgb = rendering.composite_rgb(
             weights, torch.sigmoid(colour_logits), background, ray_indices=ray_indices, num_rays=num_rays,
@@ -436,13 +433,13 @@ class PoroNerfactoModel(Model):
                 eps=self.config.mle_eps,
             )
             loss_dict = {"mle_loss": per_ray.mean()}
-        if self.training and self.distortion_loss_mult > 0:
+        if self.training and self.config.distortion_loss_mult > 0:
             spacing = lambda t: regularizers.piecewise_spacing(t, self.config.near_plane, self.config.far_plane)  # noqa: E731
             per_ray = regularizers.distortion_loss_packed(
                 samples["weights"], spacing(samples["t_starts"]), spacing(samples["t_ends"]), samples["ray_indices"],
                 samples["num_rays"],
             )
-            loss_dict["distortion_loss"] = self.distortion_loss_mult * per_ray.mean()
+            loss_dict["distortion_loss"] = self.config.distortion_loss_mult * per_ray.mean()
         if self.training:
             self.camera_optimizer.get_loss_dict(loss_dict)
         return loss_dict

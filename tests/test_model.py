@@ -168,8 +168,8 @@ def test_per_scene_defaults(bounded):
         if bounded
         else dict(background_color="white", min_weight=0.0, distortion_loss_mult=0.0, cone_angle=1 / 256, levels=4)
     )
-    got = dict(background_color=model.background_color, min_weight=model.min_weight,
-               distortion_loss_mult=model.distortion_loss_mult, cone_angle=model.cone_angle,
+    got = dict(background_color=model.config.background_color, min_weight=model.config.min_weight,
+               distortion_loss_mult=model.config.distortion_loss_mult, cone_angle=model.cone_angle,
                levels=model.occupancy_grid.levels)  # fmt: skip
     assert got == expected
     assert (model.field.spatial_distortion is None) == bounded
