@@ -23,7 +23,6 @@ from nerfstudio.data.dataparsers.blender_dataparser import Blender, BlenderDataP
 from nerfstudio.plugins.registry_dataparser import DataParserSpecification
 
 BUNDLED_SCENE = Path(__file__).resolve().parent / "scene_data" / "mic_100"
-SCENE_BOUNDED_KEY = "poro_scene_bounded"  # dataset metadata key: written by PoroDataManager, read by the model
 
 
 @dataclass

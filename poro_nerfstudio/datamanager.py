@@ -1,10 +1,13 @@
-"""A datamanager that records whether a scene is bounded.
+"""A datamanager that records where the scene is.
 
 :class:`PoroDataManagerConfig` is nerfstudio's ``VanillaDataManager`` (single process, right for a CPU), which also
-records in the dataset metadata whether the scene is bounded: true when every training camera lies outside the scene
-box, as in object-centric captures (Blender), false when cameras sit inside it (real captures, which nerfstudio's
-parsers scale into the box). The model turns contraction, appearance codes and pose refinement on or off from it,
-unless the user sets them.
+records in the training dataset's metadata, from the training cameras (:mod:`poro_nerfstudio.scene`):
+
+- whether the scene is bounded: true when every training camera lies outside the scene box, as in object-centric
+  captures (Blender), false when cameras sit inside it (real captures, which nerfstudio's parsers scale into the
+  box). The model turns contraction, appearance codes and pose refinement on or off from it, unless the user sets
+  them;
+- the region an unbounded scene's field resolves finely (:func:`poro_nerfstudio.scene.focus_region`).
 """
 
 from __future__ import annotations
@@ -15,30 +18,25 @@ from typing import Type
 import torch
 
 from nerfstudio.data.datamanagers.base_datamanager import VanillaDataManager, VanillaDataManagerConfig
-from nerfstudio.data.scene_box import SceneBox
 
-from poro_nerfstudio.data import SCENE_BOUNDED_KEY
-
-
-def cameras_outside_box(camera_origins: torch.Tensor, scene_box: SceneBox) -> bool:
-    """True when every camera origin lies strictly outside the axis-aligned scene box."""
-    lo, hi = scene_box.aabb[0].to(camera_origins), scene_box.aabb[1].to(camera_origins)
-    inside = ((camera_origins > lo) & (camera_origins < hi)).all(dim=-1)
-    return bool(camera_origins.shape[0] > 0 and not inside.any())
+from poro_nerfstudio.scene import SCENE_BOUNDED_KEY, SCENE_REGION_KEY, cameras_outside_box, focus_region
 
 
 @dataclass
 class PoroDataManagerConfig(VanillaDataManagerConfig):
-    """nerfstudio's single-process datamanager, which also records whether the scene is bounded."""
+    """nerfstudio's single-process datamanager, which also records where the scene is."""
 
     _target: Type = field(default_factory=lambda: PoroDataManager)
 
 
 class PoroDataManager(VanillaDataManager):
-    """``VanillaDataManager`` that writes ``poro_scene_bounded`` into the training dataset's metadata."""
+    """``VanillaDataManager`` that writes ``poro_scene_bounded`` and ``poro_scene_region`` into the training metadata."""
 
     def create_train_dataset(self):
         dataset = super().create_train_dataset()
-        origins = dataset.cameras.camera_to_worlds[:, :3, 3]
-        dataset.metadata[SCENE_BOUNDED_KEY] = cameras_outside_box(origins, dataset.scene_box)
+        cameras = dataset.cameras
+        aabb = dataset.scene_box.aabb.float()
+        dataset.metadata[SCENE_BOUNDED_KEY] = cameras_outside_box(cameras.camera_to_worlds[:, :3, 3], aabb)
+        tan_half_fov = torch.maximum(cameras.cx / cameras.fx, cameras.cy / cameras.fy).reshape(-1)
+        dataset.metadata[SCENE_REGION_KEY] = focus_region(cameras.camera_to_worlds.float(), tan_half_fov.float(), aabb)
         return dataset

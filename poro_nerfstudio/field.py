@@ -12,8 +12,9 @@ space. The two heads are separate methods so that the model can run the colour h
 survive empty-space skipping and early termination.
 
 Where it breaks:
-- positions are normalised to ``[0, 1]^3`` by the scene box (bounded scenes) or by nerfstudio's ``SceneContraction``
-  (unbounded scenes, contracted into ``[-2, 2]^3`` and then mapped to ``[0, 1]^3``). Points outside the box are
+- positions are normalised to ``[0, 1]^3`` by the scene box (bounded scenes) or, in unbounded scenes, mapped by the
+  box onto ``[-1, 1]^3``, contracted by nerfstudio's ``SceneContraction`` into ``[-2, 2]^3`` and then mapped to
+  ``[0, 1]^3``. Points outside the box are
   clamped onto it, so the field is constant outside; the marcher never samples there for bounded scenes.
 - The field runs in float32. Logits are unbounded: the renderer, not the field, keeps them finite downstream.
 """
@@ -60,7 +61,8 @@ class PoroField(nn.Module):
     """Hash-grid porosity field: logits ``a`` (rho = sigmoid(a)) and colour logits ``u``.
 
     Args:
-        aabb: scene box ``[[x0, y0, z0], [x1, y1, z1]]``; positions are normalised by it.
+        aabb: box ``[[x0, y0, z0], [x1, y1, z1]]``; positions are normalised by it (bounded scenes), or it is the
+            region contraction leaves as it is (unbounded scenes).
         num_levels, features_per_level, log2_hashmap_size, min_res, max_res: the hash grid
             (see :class:`poro_nerfstudio.encoding.HashGridEncoding`).
         hidden_dim: width of the rho MLP's hidden layer.
@@ -115,7 +117,8 @@ class PoroField(nn.Module):
     def normalize_positions(self, positions: Float[Tensor, "*bs 3"]) -> Float[Tensor, "*bs 3"]:
         """World positions to the encoder's domain ``[0, 1]^3`` (clamped)."""
         if self.spatial_distortion is not None:
-            x = (self.spatial_distortion(positions) + 2.0) / 4.0  # contraction maps onto [-2, 2]^3
+            centre, half = (self.aabb[0] + self.aabb[1]) / 2, (self.aabb[1] - self.aabb[0]) / 2
+            x = (self.spatial_distortion((positions - centre) / half) + 2.0) / 4.0  # contraction maps onto [-2, 2]^3
         else:
             x = (positions - self.aabb[0]) / (self.aabb[1] - self.aabb[0])
         return x.clamp(0.0, 1.0)

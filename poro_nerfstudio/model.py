@@ -32,12 +32,12 @@ from nerfstudio.models.base_model import Model, ModelConfig
 from nerfstudio.utils import colormaps
 
 from poro_nerfstudio import host_memory, losses, regularizers, rendering
-from poro_nerfstudio.data import SCENE_BOUNDED_KEY
+from poro_nerfstudio.scene import SCENE_BOUNDED_KEY, SCENE_REGION_KEY
 from poro_nerfstudio.field import PoroField, initial_logit
 from poro_nerfstudio.occupancy import OccupancyGrid, march_rays, ray_aabb_intersect
-from poro_nerfstudio.sample_selection import select_samples
+from poro_nerfstudio.sample_selection import select_samples, thin_samples
 
-BACKGROUNDS = ("white", "black", "random", "last_sample")
+BACKGROUNDS = ("auto", "white", "black", "random", "last_sample")
 USEFUL_WEIGHT = 1e-4  # a sample "counts" when its weight is above this: the same as nerfacc's early-stop transmittance
 
 
@@ -53,9 +53,12 @@ class PoroNerfactoModelConfig(ModelConfig):
     field                             bounded              unbounded             chosen by
     ================================  ===================  ====================  ==========================================
     contraction (``bounded``)         off                  nerfacto's (inf norm) the data's extent
+    finely resolved cube              the scene box        ``focus_region``      what the cameras look at
     ``grid_levels``                   1                    4 (box x 8)           nerfacc's cascade for unbounded scenes
     ``cone_angle``                    0                    1/256                 instant-ngp
     appearance codes, pose refinement off                  on (SO3xR3)           nerfacto's real-capture defaults
+    ``background_color``              white                random                horns, 300 s: +1.4 dB over white
+    ``min_weight``                    0                    1e-3                  nerfacc's ``alpha_thre``'s role
     ================================  ===================  ====================  ==========================================
 
     The training length follows the data too (``PoroTrainerConfig.train_epochs``).
@@ -73,12 +76,12 @@ class PoroNerfactoModelConfig(ModelConfig):
     """No sample closer to the camera than this (world units)."""
     far_plane: float = 1000.0
     """No sample farther than this (world units); unbounded scenes are also limited by the grid's outer cascade."""
-    background_color: Literal["white", "black", "random", "last_sample"] = "white"
+    background_color: Literal["auto", "white", "black", "random", "last_sample"] = "auto"
     """Colour a ray shows when it escapes, with nerfstudio's semantics ("random": a random colour per ray in
     training, black in evaluation; "last_sample": the colour of the ray's last sample, as nerfacto on real data).
-    Blender data composites its RGBA images on white, so "white" matches it. On real captures "random" makes every
-    ray opaque and 6x faster to train, but it learnt a wall near the cameras that does not generalise (test PSNR
-    10.9 dB against 19.8 on a training view of horns): see docs/real_captures.md before changing this default."""
+    auto: "white" for bounded scenes (Blender data composites its RGBA images on white), "random" for unbounded ones
+    (a real image has no background: a random colour can only be matched by an opaque ray, and opaque rays
+    terminate early; on horns at 300 s it gave 19.4 dB against 18.0 with white, docs/real_captures.md)."""
     bounded: Optional[bool] = None
     """Bounded scene (no contraction, one grid level, uniform steps). None: follow the data, i.e. bounded when every
     training camera lies outside the scene box (object-centric captures such as Blender's)."""
@@ -125,6 +128,10 @@ class PoroNerfactoModelConfig(ModelConfig):
     grid_resolution: int = 64
     """Occupancy grid cells per side and level. 64 (not nerfacc's 128): a warm-up update evaluates every cell, which
     costs 8x more at 128^3 on a CPU; at 64 a cell is about 4.6 delta0 wide on the Blender box."""
+    focus_region: bool = True
+    """Unbounded scenes: centre the finely resolved cube (the field's contraction and the occupancy grid's inner
+    cascade) on what the training cameras look at, sized to their view there (:func:`poro_nerfstudio.scene.
+    focus_region`), instead of the parser's box, which nerfstudio fits to the cameras. False: the parser's box."""
     mark_invisible_cells: bool = False
     """Unbounded scenes: mark the occupancy-grid cells no training camera sees as empty, never evaluated
     (:meth:`OccupancyGrid.mark_invisible_cells`). Off: on horns at 600 s it gave 10.37 dB on 2 test views against
@@ -143,10 +150,16 @@ class PoroNerfactoModelConfig(ModelConfig):
     update, so updating 4x as often carves out empty space sooner, which matters on a CPU, where the first steps
     with a dense grid are slow (lego_200, equal time: +1.9 dB at 30 s, +0.4 dB at 600 s;
     benchmarks/results/warmup.md)."""
-    min_weight: float = 0.0
+    min_weight: Optional[float] = None
     """Drop samples whose compositing weight, from the no-grad pass, is below this, in training and rendering alike
-    (:mod:`poro_nerfstudio.sample_selection`); 0 keeps them. 1e-3 with ``background_color random`` is the fast
-    real-capture setting of docs/real_captures.md, which does not generalise yet."""
+    (:mod:`poro_nerfstudio.sample_selection`); 0 keeps them. None: 0 for bounded scenes, 1e-3 for unbounded ones,
+    where it drops the faint tail of each ray that matters little to its pixel (nerfacc's ``alpha_thre`` plays the
+    same part)."""
+    max_samples_per_ray: int = 48
+    """Sample budget per ray, before termination (:func:`poro_nerfstudio.sample_selection.thin_samples`): a ray
+    that marches through more occupied steps keeps one in every ``ceil(N / budget)``, standing for its run, a
+    coarser quadrature of the same ray. It binds while the occupancy grid is dense (an unbounded scene's first
+    minutes: 600 steps per ray on horns); 0 disables it."""
     early_stop_eps: float = 1e-4
     """Drop the samples after a ray's transmittance falls below this (nerfacc's early-stop value). 0 disables it."""
     distortion_loss_mult: float = 0.0
@@ -190,12 +203,14 @@ class PoroNerfactoModelConfig(ModelConfig):
             raise ValueError(f"--pipeline.model.mle-eps must be in (0, 0.5), got {self.mle_eps}; try 1e-3.")
         if not 0 < self.init_accumulation < 1:
             raise ValueError(f"--pipeline.model.init-accumulation must be in (0, 1), got {self.init_accumulation}.")
-        if not 0 <= self.min_weight < 1:
+        if self.min_weight is not None and not 0 <= self.min_weight < 1:
             raise ValueError(f"--pipeline.model.min-weight must be in [0, 1), got {self.min_weight}; try 1e-3.")
         if not self.distortion_loss_mult >= 0:
             raise ValueError(f"--pipeline.model.distortion-loss-mult must be >= 0, got {self.distortion_loss_mult}.")
         if not 0 <= self.early_stop_eps < 1:
             raise ValueError(f"--pipeline.model.early-stop-eps must be in [0, 1), got {self.early_stop_eps}.")
+        if self.max_samples_per_ray < 0:
+            raise ValueError(f"--pipeline.model.max-samples-per-ray must be >= 0 (0: no budget), got {self.max_samples_per_ray}.")
         if self.occ_update_every < 1 or self.grid_resolution < 1:
             raise ValueError("--pipeline.model.occ-update-every and --pipeline.model.grid-resolution must be >= 1.")
 
@@ -216,12 +231,19 @@ class PoroNerfactoModel(Model):
         cfg = self.config
         if cfg.retain_freed_memory:
             host_memory.retain_freed_memory()
-        aabb = self.scene_box.aabb.float()
         metadata = self.kwargs.get("metadata") or {}
         self.bounded = bool(metadata.get(SCENE_BOUNDED_KEY, False)) if cfg.bounded is None else cfg.bounded
+        aabb = self.scene_box.aabb.float()
+        if not self.bounded and cfg.focus_region and SCENE_REGION_KEY in metadata:
+            aabb = torch.as_tensor(metadata[SCENE_REGION_KEY]).float().reshape(2, 3)
+        self.register_buffer("region", aabb.clone(), persistent=False)
         diagonal = float((aabb[1] - aabb[0]).norm())
         self.delta0 = cfg.delta0 if cfg.delta0 is not None else diagonal / 512
         self.cone_angle = cfg.cone_angle if cfg.cone_angle is not None else (0.0 if self.bounded else 1.0 / 256)
+        self.background_color = cfg.background_color
+        if self.background_color == "auto":
+            self.background_color = "white" if self.bounded else "random"
+        self.min_weight = cfg.min_weight if cfg.min_weight is not None else (0.0 if self.bounded else 1e-3)
         use_appearance = cfg.use_appearance_embedding if cfg.use_appearance_embedding is not None else not self.bounded
         camera_mode = cfg.camera_optimizer_mode
         if camera_mode == "auto":
@@ -301,7 +323,7 @@ class PoroNerfactoModel(Model):
 
     def background(self, num_rays: int, device: torch.device) -> Float[Tensor, "num_rays 3"]:
         """The background each ray shows when it escapes (nerfstudio's semantics for "random")."""
-        bg = self.config.background_color
+        bg = self.background_color
         if bg == "random" and self.training:
             # One colour per ray, used for the prediction and the target alike: nerfstudio's "random" semantics
             # (blend_background_for_loss_computation) written as an ordinary per-ray background tensor.
@@ -337,12 +359,18 @@ class PoroNerfactoModel(Model):
             marched_indices = ray_indices
             deltas = t_ends - t_starts
             t_mids = (t_starts + t_ends) / 2
+            thinned = thin_samples(
+                ray_indices, t_starts, t_ends, num_rays, self.config.max_samples_per_ray, jitter=self.training
+            )
+            if thinned is not None:
+                rep, deltas, t_starts, t_ends = thinned
+                ray_indices, t_mids = ray_indices[rep], t_mids[rep]
             positions = rays_o[ray_indices] + rays_d[ray_indices] * t_mids[:, None]
         # A no-grad pass of the rho head, in rounds, finds where each ray terminates (sample_selection); only the
         # survivors are evaluated again, with autograd in training (the backward pass is the expensive part).
         keep = select_samples(
             self.field.logits, positions, ray_indices, num_rays, deltas, self.delta0,
-            early_stop_eps=self.config.early_stop_eps, min_weight=self.config.min_weight,
+            early_stop_eps=self.config.early_stop_eps, min_weight=self.min_weight,
         )
         ray_indices, deltas, t_mids, positions, t_starts, t_ends = self._select(
             keep, ray_indices, deltas, t_mids, positions, t_starts, t_ends
@@ -355,7 +383,7 @@ class PoroNerfactoModel(Model):
             geo_features, rays_d[ray_indices], camera_indices[ray_indices] if camera_indices is not None else None
         )
         background = self.background(num_rays, device)
-        if self.config.background_color == "last_sample":  # nerfacto's: the last surviving sample's colour, with gradient
+        if self.background_color == "last_sample":  # nerfacto's: the last surviving sample's colour, with gradient
             background = rendering.last_sample_per_ray(torch.sigmoid(colour_logits), ray_indices, num_rays, background)
         rgb = rendering.composite_rgb(
             weights, torch.sigmoid(colour_logits), background, ray_indices=ray_indices, num_rays=num_rays,

@@ -1,4 +1,12 @@
-"""Which marched samples the field evaluates: a no-grad pass in rounds that stops at each ray's termination.
+"""Which marched samples the field evaluates: a per-ray budget, then a no-grad pass that stops at termination.
+
+Budget (:func:`thin_samples`). While the occupancy grid is still dense (the first minutes on an unbounded scene),
+a ray can march through 600 occupied lattice steps. A ray with ``N > B`` samples keeps one sample in each run of
+``m = ceil(N / B)`` consecutive ones, which stands for the whole run: its step length becomes the run's summed
+length, so the porosity renderer (which is step-aware, ``DESIGN.md`` §2) integrates the same ray with a coarser
+quadrature. Once the grid has carved empty space, rays have fewer than ``B`` samples and keep all of them.
+
+Termination (:func:`select_samples`).
 
 The marcher emits every sample in an occupied cell, including those behind the first surface, which the grid cannot
 carve (no training ray reaches them, so their rho never falls). Of those samples only a prefix of each ray matters:
@@ -32,6 +40,80 @@ from torch import Tensor
 from poro_nerfstudio.rendering import tau_from_logits, weights_from_logits_packed
 
 LogitsFn = Callable[[Float[Tensor, "n 3"]], Float[Tensor, "n"]]
+Thinned = tuple[Int[Tensor, "m"], Float[Tensor, "m"], Float[Tensor, "m"], Float[Tensor, "m"]]
+
+
+@torch.no_grad()
+def thin_samples(
+    ray_indices: Int[Tensor, "total_samples"],
+    t_starts: Float[Tensor, "total_samples"],
+    t_ends: Float[Tensor, "total_samples"],
+    num_rays: int,
+    budget: int,
+    jitter: bool = False,
+) -> Optional[Thinned]:
+    """At most ``budget`` samples per ray (see the module docstring), or None when no ray has more.
+
+    Ray ``r`` with ``N_r`` samples is cut into runs of ``m_r = ceil(N_r / budget)`` consecutive samples (the last run
+    may be shorter). Each run keeps one representative: the sample at offset ``min(phase_r, run length - 1)``, where
+    ``phase_r`` is uniform in ``[0, m_r)`` with ``jitter`` (training: every sample of a run can stand for it) and
+    ``m_r // 2`` without (rendering: deterministic).
+
+    Returns ``(representatives, deltas, t_starts, t_ends)``: the representatives' indices into the packed samples
+    (sorted, so the result is still sorted by ray), each run's summed step length (the gaps of skipped empty cells
+    between its samples excluded) and the run's first start and last end.
+
+    Example: a ray of 10 samples with budget 4 has m = 3: runs {0,1,2}, {3,4,5}, {6,7,8}, {9}; without jitter the
+    representatives are samples 1, 4, 7 and 9.
+    """
+    total = ray_indices.shape[0]
+    if total == 0 or budget <= 0:
+        return None
+    counts = torch.bincount(ray_indices, minlength=num_rays)
+    if int(counts.max()) <= budget:
+        return None
+    device = ray_indices.device
+    run = torch.div(counts + budget - 1, budget, rounding_mode="floor").clamp(min=1)
+    starts = torch.cumsum(counts, 0) - counts
+    rank = torch.arange(total, device=device) - starts.index_select(0, ray_indices)
+    m = run.index_select(0, ray_indices)
+    offset = rank % m
+    first = offset == 0
+    group = torch.cumsum(first.to(torch.int64), 0) - 1
+    num_groups = int(group[-1]) + 1
+    size = torch.bincount(group, minlength=num_groups)
+    first_index = torch.nonzero(first)[:, 0]
+    if jitter:
+        phase = torch.floor(torch.rand(num_rays, device=device) * run).to(torch.int64).clamp(max=run - 1)
+    else:
+        phase = torch.div(run, 2, rounding_mode="floor")
+    group_ray = ray_indices.index_select(0, first_index)
+    rep = first_index + torch.minimum(phase.index_select(0, group_ray), size - 1)
+    deltas = torch.zeros(num_groups, dtype=t_starts.dtype, device=device).index_add_(0, group, t_ends - t_starts)
+    last_index = first_index + size - 1
+    return rep, deltas, t_starts.index_select(0, first_index), t_ends.index_select(0, last_index)
+
+
+def reference_thin_samples(ray_indices, t_starts, t_ends, num_rays: int, budget: int) -> Optional[Thinned]:
+    """Twin of :func:`thin_samples` without jitter: a loop over rays and runs, in float64."""
+    if ray_indices.shape[0] == 0 or budget <= 0:
+        return None
+    counts = torch.bincount(ray_indices, minlength=num_rays).tolist()
+    if max(counts) <= budget:
+        return None
+    reps, deltas, starts, ends = [], [], [], []
+    base = 0
+    for n in counts:
+        m = max(1, -(-n // budget))
+        for lo in range(0, n, m):
+            hi = min(lo + m, n)
+            reps.append(base + lo + min(m // 2, hi - lo - 1))
+            deltas.append(sum(float(t_ends[base + i]) - float(t_starts[base + i]) for i in range(lo, hi)))
+            starts.append(float(t_starts[base + lo]))
+            ends.append(float(t_ends[base + hi - 1]))
+        base += n
+    f64 = lambda values: torch.tensor(values, dtype=torch.float64)  # noqa: E731
+    return torch.tensor(reps, dtype=torch.int64), f64(deltas), f64(starts), f64(ends)
 
 
 def _final_mask(logits, ray_indices, num_rays, deltas, delta0, early_stop_eps, min_weight) -> Tensor:

@@ -17,7 +17,7 @@ from torch import Tensor, nn
 from nerfstudio.cameras.rays import RayBundle
 from nerfstudio.data.scene_box import SceneBox
 
-from poro_nerfstudio.data import SCENE_BOUNDED_KEY
+from poro_nerfstudio.scene import SCENE_BOUNDED_KEY, SCENE_REGION_KEY
 from poro_nerfstudio.model import PoroNerfactoModelConfig
 
 BOX = 1.5  # the Blender scene box, [-1.5, 1.5]^3
@@ -102,8 +102,8 @@ def test_early_termination_changes_composites_by_at_most_eps(training: bool, sha
     # T_cut <= eps of accumulation: 1e-4 is the bound the issue asks for, no slack added.
     eps = 1e-4
     field = BallField(sharpness=sharpness)
-    with_et = make_model(field, early_stop_eps=eps)
-    without = make_model(field, early_stop_eps=0.0)
+    with_et = make_model(field, early_stop_eps=eps, max_samples_per_ray=0)  # no budget: termination alone
+    without = make_model(field, early_stop_eps=0.0, max_samples_per_ray=0)
     fill_grid(with_et)
     without.occupancy_grid.load_state_dict(with_et.occupancy_grid.state_dict())
     rays = camera_rays(48)
@@ -132,8 +132,8 @@ def test_skipping_matches_uniform_sampling_on_a_mostly_empty_scene(sharpness: fl
     # A ball of radius 0.3 in the 3-unit box: 0.4% of its volume. The grid (64^3 cells of 0.047, 32 warm-up
     # updates) keeps the cells where rho reaches the threshold min(0.01, mean occupancy).
     field = BallField(sharpness=sharpness)
-    skipping = make_model(field)
-    uniform = make_model(field, skip_empty_space=False, early_stop_eps=0.0)
+    skipping = make_model(field, max_samples_per_ray=0)
+    uniform = make_model(field, skip_empty_space=False, early_stop_eps=0.0, max_samples_per_ray=0)
     fill_grid(skipping)
     rays = camera_rays(64)
     a, b = render(skipping, rays, training=False), render(uniform, rays, training=False)
@@ -166,9 +166,9 @@ def test_per_scene_defaults(bounded):
     expected = (
         dict(background_color="white", min_weight=0.0, distortion_loss_mult=0.0, cone_angle=0.0, levels=1)
         if bounded
-        else dict(background_color="white", min_weight=0.0, distortion_loss_mult=0.0, cone_angle=1 / 256, levels=4)
+        else dict(background_color="random", min_weight=1e-3, distortion_loss_mult=0.0, cone_angle=1 / 256, levels=4)
     )
-    got = dict(background_color=model.config.background_color, min_weight=model.config.min_weight,
+    got = dict(background_color=model.background_color, min_weight=model.min_weight,
                distortion_loss_mult=model.config.distortion_loss_mult, cone_angle=model.cone_angle,
                levels=model.occupancy_grid.levels)  # fmt: skip
     assert got == expected
@@ -184,3 +184,35 @@ def test_random_background_trains_and_renders_black():
     assert a.shape == (5, 3) and not torch.equal(a, b) and ((a >= 0) & (a <= 1)).all()
     model.eval()
     assert torch.equal(model.background(5, torch.device("cpu")), torch.zeros(5, 3))
+
+
+def test_unbounded_field_and_grid_follow_the_focus_region():
+    """The datamanager's region, not the parser's box, is what contraction leaves as it is and the grid's inner level."""
+    scene_box = SceneBox(aabb=torch.tensor([[-1.0] * 3, [1.0] * 3]))
+    region = torch.tensor([[3.0, 4.0, 5.0], [5.0, 6.0, 7.0]])
+    model = PoroNerfactoModelConfig().setup(
+        scene_box=scene_box, num_train_data=4, metadata={SCENE_BOUNDED_KEY: False, SCENE_REGION_KEY: region}
+    )
+    points = torch.tensor([[4.0, 5.0, 6.0], [5.0, 6.0, 7.0], [3.0, 4.0, 5.0], [0.0, 0.0, 0.0]])
+    got = model.field.normalize_positions(points)
+    torch.testing.assert_close(got[0], torch.full((3,), 0.5))
+    torch.testing.assert_close(got[1], torch.full((3,), 0.75))  # the region's corner: contraction starts at |x| = 1
+    torch.testing.assert_close(got[2], torch.full((3,), 0.25))
+    assert bool((got[3] < 0.25).all())  # the parser's origin is outside the region now: contracted
+    torch.testing.assert_close(model.occupancy_grid.aabbs[0], region.flatten())
+    off = PoroNerfactoModelConfig(focus_region=False).setup(
+        scene_box=scene_box, num_train_data=4, metadata={SCENE_BOUNDED_KEY: False, SCENE_REGION_KEY: region}
+    )
+    torch.testing.assert_close(off.occupancy_grid.aabbs[0], scene_box.aabb.flatten())
+
+
+def test_sample_budget_caps_samples_and_keeps_a_smooth_composite():
+    """max_samples_per_ray thins dense rays to the budget; on a smooth field the composite barely moves."""
+    field = BallField(sharpness=5.0)
+    dense = make_model(field, skip_empty_space=False, early_stop_eps=0.0, max_samples_per_ray=0)
+    thin = make_model(field, skip_empty_space=False, early_stop_eps=0.0, max_samples_per_ray=32)
+    rays = camera_rays(24)
+    a, b = render(dense, rays, False), render(thin, rays, False)
+    assert a["samples_per_ray"].max() > 200 and b["samples_per_ray"].max() <= 32
+    torch.testing.assert_close(b["accumulation"], a["accumulation"], atol=0.02, rtol=0)
+    torch.testing.assert_close(b["rgb"], a["rgb"], atol=0.03, rtol=0)

@@ -1,11 +1,17 @@
-"""select_samples (rounds that stop at termination) keeps exactly the samples a full no-grad pass would keep."""
+"""select_samples keeps exactly the samples a full no-grad pass would keep; thin_samples matches its loop twin."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from poro_nerfstudio.sample_selection import reference_select_samples, select_samples
+from poro_nerfstudio.rendering import weights_from_logits_packed
+from poro_nerfstudio.sample_selection import (
+    reference_select_samples,
+    reference_thin_samples,
+    select_samples,
+    thin_samples,
+)
 
 
 def packed_rays(seed: int, num_rays: int = 64, max_len: int = 300):
@@ -70,3 +76,57 @@ def test_nothing_to_select():
     assert select_samples(fn, *empty, 0.01) is None
     positions, ray_indices, num_rays, deltas = packed_rays(0)
     assert select_samples(fn, positions, ray_indices, num_rays, deltas, 0.01, 0.0, 0.0) is None
+
+
+# -- the per-ray budget ----------------------------------------------------------------------------------------------
+def packed_intervals(seed: int, num_rays: int = 40, max_len: int = 400):
+    """Sorted intervals per ray, with gaps between them (the skipped empty cells)."""
+    g = torch.Generator().manual_seed(seed)
+    counts = torch.randint(0, max_len, (num_rays,), generator=g)
+    counts[:4] = torch.tensor([0, 1, max_len, 48])
+    ray_indices = torch.arange(num_rays).repeat_interleave(counts)
+    steps = torch.rand(ray_indices.shape[0], generator=g) * 0.02 + 0.001
+    gaps = torch.rand(ray_indices.shape[0], generator=g) * 0.05 * (torch.rand(ray_indices.shape[0], generator=g) < 0.1)
+    t_ends = torch.cumsum(steps + gaps, 0)
+    return ray_indices, t_ends - steps, t_ends, num_rays
+
+
+@pytest.mark.parametrize("seed", range(3))
+@pytest.mark.parametrize("budget", [1, 7, 48])
+def test_thin_samples_matches_the_loop(seed, budget):
+    ray_indices, t_starts, t_ends, num_rays = packed_intervals(seed)
+    got = thin_samples(ray_indices, t_starts, t_ends, num_rays, budget)
+    want = reference_thin_samples(ray_indices, t_starts, t_ends, num_rays, budget)
+    torch.testing.assert_close(got[0], want[0])
+    for g, w in zip(got[1:], want[1:]):
+        torch.testing.assert_close(g.double(), w, rtol=1e-5, atol=1e-5)
+    kept = torch.bincount(ray_indices[got[0]], minlength=num_rays)
+    counts = torch.bincount(ray_indices, minlength=num_rays)
+    assert bool((kept <= budget).all()) and bool((kept == counts.clamp(max=budget)).logical_or(counts > budget).all())
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_jittered_thinning_keeps_each_run_and_its_length(seed):
+    """With jitter every representative lies in its run and each ray's summed step length is unchanged."""
+    ray_indices, t_starts, t_ends, num_rays = packed_intervals(seed)
+    rep, deltas, starts, ends = thin_samples(ray_indices, t_starts, t_ends, num_rays, 16, jitter=True)
+    assert bool((t_starts[rep] >= starts).all()) and bool((t_ends[rep] <= ends).all())
+    assert bool((rep[1:] > rep[:-1]).all())  # still sorted by ray
+    per_ray = lambda values, idx: torch.zeros(num_rays, dtype=torch.float64).index_add_(0, idx, values.double())  # noqa: E731
+    torch.testing.assert_close(per_ray(deltas, ray_indices[rep]), per_ray(t_ends - t_starts, ray_indices))
+
+
+def test_thinning_is_exact_for_a_constant_field():
+    """tau is linear in the step length, so a ray through a constant rho composites to the same accumulation."""
+    ray_indices, t_starts, t_ends, num_rays = packed_intervals(0)
+    rep, deltas, _, _ = thin_samples(ray_indices, t_starts, t_ends, num_rays, 5, jitter=True)
+    full, _ = weights_from_logits_packed(torch.full_like(t_starts, -3.0), ray_indices, num_rays, t_ends - t_starts, 0.01)
+    thin, _ = weights_from_logits_packed(torch.full_like(deltas, -3.0), ray_indices[rep], num_rays, deltas, 0.01)
+    acc = lambda w, idx: torch.zeros(num_rays, dtype=torch.float64).index_add_(0, idx, w.double())  # noqa: E731
+    torch.testing.assert_close(acc(thin, ray_indices[rep]), acc(full, ray_indices), rtol=1e-4, atol=1e-5)
+
+
+def test_no_thinning_under_budget():
+    ray_indices, t_starts, t_ends, num_rays = packed_intervals(1, max_len=30)
+    assert thin_samples(ray_indices, t_starts, t_ends, num_rays, 48) is None
+    assert thin_samples(ray_indices, t_starts, t_ends, num_rays, 0) is None

@@ -1,0 +1,80 @@
+"""Where a scene is, from its training cameras: bounded or not, and the region the field resolves finely.
+
+nerfstudio's parsers scale a real capture so that its *cameras* fill the box ``[-1, 1]^3``. What the cameras look
+at can lie well outside it: on LLFF's horns (forward-facing) the subject is 4.4 units in front of cameras that span
+2 units, so under nerfacto's contraction of the unit box the whole subject is squeezed into the shell
+``|x| in [1.7, 2]`` of the hash grid's domain, and the grid's finest cells sit among the cameras, where nothing is.
+:func:`focus_region` moves the finely resolved region onto what the cameras look at.
+
+Both functions read only camera poses and intrinsics, so a run and its ``ns-eval`` get the same answer.
+"""
+
+from __future__ import annotations
+
+import torch
+from jaxtyping import Float
+from torch import Tensor
+
+SCENE_BOUNDED_KEY = "poro_scene_bounded"
+"""Dataset metadata key (a bool): written by :class:`poro_nerfstudio.datamanager.PoroDataManager`, read by the model."""
+SCENE_REGION_KEY = "poro_scene_region"
+"""Dataset metadata key (a 2x3 tensor, :func:`focus_region`): written by the datamanager, read by the model."""
+MIN_FRONT_FRACTION = 0.9
+""":func:`focus_region` trusts the focus point when at least this fraction of cameras look towards it."""
+
+
+def cameras_outside_box(camera_origins: Float[Tensor, "n 3"], aabb: Float[Tensor, "2 3"]) -> bool:
+    """True when every camera origin lies strictly outside the axis-aligned box ``aabb`` (an object-centric scene)."""
+    lo, hi = aabb[0].to(camera_origins), aabb[1].to(camera_origins)
+    inside = ((camera_origins > lo) & (camera_origins < hi)).all(dim=-1)
+    return bool(camera_origins.shape[0] > 0 and not inside.any())
+
+
+def focus_point(
+    origins: Float[Tensor, "n 3"], directions: Float[Tensor, "n 3"]
+) -> tuple[Float[Tensor, "3"], Float[Tensor, ""]]:
+    """The point nearest, in least squares, to every camera's optical axis, and the fraction of cameras facing it.
+
+    .. math:: f = \\arg\\min_x \\sum_i \\|(I - d_i d_i^T)(x - o_i)\\|^2
+              = \\Big(\\sum_i P_i\\Big)^{-1} \\sum_i P_i o_i, \\qquad P_i = I - d_i d_i^T
+
+    (nerfstudio's ``focus`` centring does the same). Solved in float64. Breaks when every axis is parallel (the
+    3x3 system is singular): then the mean origin is returned with a facing fraction of 0.
+    """
+    o = origins.double()
+    d = torch.nn.functional.normalize(directions.double(), dim=-1)
+    projectors = torch.eye(3, dtype=torch.float64) - d[:, :, None] * d[:, None, :]
+    a = projectors.sum(dim=0)
+    b = (projectors @ o[:, :, None]).sum(dim=0)[:, 0]
+    if torch.linalg.matrix_rank(a) < 3:
+        return origins.mean(dim=0), origins.new_zeros(())
+    f = torch.linalg.solve(a, b)
+    facing = (((f - o) * d).sum(dim=-1) > 0).double().mean()
+    return f.to(origins.dtype), facing.to(origins.dtype)
+
+
+def focus_region(
+    camera_to_worlds: Float[Tensor, "n 3 4"],
+    tan_half_fov: Float[Tensor, "n"],
+    fallback: Float[Tensor, "2 3"],
+) -> Float[Tensor, "2 3"]:
+    """The cube the field resolves finely in an unbounded scene (contraction maps everything outside it).
+
+    When the cameras look at a common point ``f`` (:func:`focus_point`; at least :data:`MIN_FRONT_FRACTION` of them
+    facing it), the cube is centred on ``f`` with half-size ``median_i |f - o_i| * median_i tan(fov_i / 2)``: the
+    half-width of a median camera's view at the focus distance, so the subject of a forward-facing capture or an
+    orbit falls inside it. Otherwise (cameras inside a room looking out), ``fallback``: the parser's scene box,
+    which holds the cameras.
+
+    ``tan_half_fov`` is each camera's larger half-field-of-view tangent, ``max(cx / fx, cy / fy)``.
+
+    Example: horns under nerfstudio-data's scaling: f = (-0.18, 4.45, -0.01), 4.45 units from the cameras,
+    tan = 252 / 421 = 0.60, so the cube is f +- 2.66 (the parser's box [-1, 1]^3 holds the cameras, not the horns).
+    """
+    origins = camera_to_worlds[:, :3, 3]
+    directions = -camera_to_worlds[:, :3, 2]  # OpenGL cameras look along -z
+    f, facing = focus_point(origins, directions)
+    if float(facing) < MIN_FRONT_FRACTION:
+        return fallback.clone()
+    half = (f - origins).norm(dim=-1).median() * tan_half_fov.median()
+    return torch.stack([f - half, f + half])

@@ -1,0 +1,59 @@
+"""focus_point and focus_region against scenes whose answer is known by construction."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from poro_nerfstudio.scene import cameras_outside_box, focus_point, focus_region
+
+
+def look_at(origins: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """OpenGL camera-to-world matrices (looking along -z) from origins towards a target."""
+    forward = torch.nn.functional.normalize(target - origins, dim=-1)
+    up = torch.tensor([0.0, 0.0, 1.0]).expand_as(forward)
+    right = torch.nn.functional.normalize(torch.cross(forward, up, dim=-1), dim=-1)
+    true_up = torch.cross(right, forward, dim=-1)
+    return torch.stack([right, true_up, -forward, origins], dim=-1)
+
+
+def test_orbit_focus_is_the_target():
+    g = torch.Generator().manual_seed(0)
+    target = torch.tensor([0.3, -0.2, 0.1])
+    angles = torch.rand(30, generator=g) * 2 * math.pi
+    origins = target + torch.stack([2 * angles.cos(), 2 * angles.sin(), 0.5 + torch.rand(30, generator=g)], dim=-1)
+    c2w = look_at(origins, target)
+    f, facing = focus_point(c2w[:, :3, 3], -c2w[:, :3, 2])
+    torch.testing.assert_close(f, target, atol=1e-5, rtol=0)
+    assert float(facing) == 1.0
+    region = focus_region(c2w, torch.full((30,), 0.5), torch.tensor([[-1.0] * 3, [1.0] * 3]))
+    half = (origins - target).norm(dim=-1).median() * 0.5
+    torch.testing.assert_close(region, torch.stack([target - half, target + half]), atol=1e-5, rtol=0)
+
+
+def test_forward_facing_focus_is_in_front_of_the_box():
+    """Cameras on a plane, all looking at a point 5 units ahead: the region is there, not around the cameras."""
+    g = torch.Generator().manual_seed(1)
+    origins = torch.cat([torch.rand(20, 2, generator=g) * 2 - 1, torch.zeros(20, 1)], dim=-1)[:, [0, 2, 1]]
+    target = torch.tensor([0.0, 5.0, 0.0])
+    c2w = look_at(origins, target)
+    region = focus_region(c2w, torch.full((20,), 0.6), torch.tensor([[-1.0] * 3, [1.0] * 3]))
+    centre = region.mean(dim=0)
+    torch.testing.assert_close(centre, target, atol=1e-4, rtol=0)
+    assert 2.9 < float(region[1, 0] - centre[0]) < 3.2  # ~5.05 units away x tan 0.6
+
+
+def test_inward_room_falls_back_to_the_box():
+    """Cameras at the centre looking outwards meet behind themselves: keep the parser's box."""
+    angles = torch.linspace(0, 2 * math.pi, 13)[:-1]
+    origins = 0.1 * torch.stack([angles.cos(), angles.sin(), torch.zeros(12)], dim=-1)
+    c2w = look_at(origins, origins * 10)
+    box = torch.tensor([[-1.0] * 3, [1.0] * 3])
+    torch.testing.assert_close(focus_region(c2w, torch.full((12,), 0.6), box), box)
+
+
+def test_cameras_outside_box():
+    box = torch.tensor([[-1.0] * 3, [1.0] * 3])
+    assert cameras_outside_box(torch.tensor([[2.0, 0, 0], [0, -3.0, 0]]), box)
+    assert not cameras_outside_box(torch.tensor([[2.0, 0, 0], [0, 0.5, 0]]), box)
