@@ -7,7 +7,8 @@ records in the training dataset's metadata, from the training cameras (:mod:`por
   captures (Blender), false when cameras sit inside it (real captures, which nerfstudio's parsers scale into the
   box). The model turns contraction, appearance codes and pose refinement on or off from it, unless the user sets
   them;
-- the region an unbounded scene's field resolves finely (:func:`poro_nerfstudio.scene.focus_region`).
+- the region an unbounded scene's field resolves finely (:func:`poro_nerfstudio.scene.focus_region`), and how far
+  in front of the cameras that scene starts (:func:`poro_nerfstudio.scene.focus_near_plane`).
 """
 
 from __future__ import annotations
@@ -19,7 +20,14 @@ import torch
 
 from nerfstudio.data.datamanagers.base_datamanager import VanillaDataManager, VanillaDataManagerConfig
 
-from poro_nerfstudio.scene import SCENE_BOUNDED_KEY, SCENE_REGION_KEY, cameras_outside_box, focus_region
+from poro_nerfstudio.scene import (
+    SCENE_BOUNDED_KEY,
+    SCENE_NEAR_KEY,
+    SCENE_REGION_KEY,
+    cameras_outside_box,
+    focus_near_plane,
+    focus_region,
+)
 
 
 @dataclass
@@ -38,5 +46,9 @@ class PoroDataManager(VanillaDataManager):
         aabb = dataset.scene_box.aabb.float()
         dataset.metadata[SCENE_BOUNDED_KEY] = cameras_outside_box(cameras.camera_to_worlds[:, :3, 3], aabb)
         tan_half_fov = torch.maximum(cameras.cx / cameras.fx, cameras.cy / cameras.fy).reshape(-1)
-        dataset.metadata[SCENE_REGION_KEY] = focus_region(cameras.camera_to_worlds.float(), tan_half_fov.float(), aabb)
+        region = focus_region(cameras.camera_to_worlds.float(), tan_half_fov.float(), aabb)
+        dataset.metadata[SCENE_REGION_KEY] = region
+        dataset.metadata[SCENE_NEAR_KEY] = focus_near_plane(
+            cameras.camera_to_worlds.float(), region, fallback=bool(torch.equal(region, aabb))
+        )
         return dataset

@@ -32,12 +32,13 @@ from nerfstudio.models.base_model import Model, ModelConfig
 from nerfstudio.utils import colormaps
 
 from poro_nerfstudio import host_memory, losses, regularizers, rendering
-from poro_nerfstudio.scene import SCENE_BOUNDED_KEY, SCENE_REGION_KEY
+from poro_nerfstudio.scene import SCENE_BOUNDED_KEY, SCENE_NEAR_KEY, SCENE_REGION_KEY
 from poro_nerfstudio.field import PoroField, initial_logit
 from poro_nerfstudio.occupancy import OccupancyGrid, march_rays, ray_aabb_intersect
 from poro_nerfstudio.sample_selection import select_samples, thin_samples
 
 BACKGROUNDS = ("auto", "white", "black", "random", "last_sample")
+DEFAULT_NEAR_PLANE = 0.05  # world units: the floor of the near plane, nerfacto's value
 USEFUL_WEIGHT = 1e-4  # a sample "counts" when its weight is above this: the same as nerfacc's early-stop transmittance
 
 
@@ -54,9 +55,10 @@ class PoroNerfactoModelConfig(ModelConfig):
     ================================  ===================  ====================  ==========================================
     contraction (``bounded``)         off                  nerfacto's (inf norm) the data's extent
     finely resolved cube              the scene box        ``focus_region``      what the cameras look at
+    ``near_plane``                    0.05                 the cube's front face dtu_scan65: no wall before the cameras
     ``grid_levels``                   1                    4 (box x 8)           nerfacc's cascade for unbounded scenes
     ``cone_angle``                    0                    1/256                 instant-ngp
-    appearance codes, pose refinement off                  on (SO3xR3)           nerfacto's real-capture defaults
+    appearance codes                  off                  on                    nerfacto's real-capture default
     ``background_color``              white                random                horns, 300 s: +1.4 dB over white
     ``min_weight``                    0                    1e-3                  nerfacc's ``alpha_thre``'s role
     ================================  ===================  ====================  ==========================================
@@ -72,8 +74,10 @@ class PoroNerfactoModelConfig(ModelConfig):
     delta0: Optional[float] = None
     """Reference step length: rho is the occupied fraction of one such step, and rays are marched on its lattice.
     None: the scene box diagonal / 512 (0.0101 for the Blender box). Must be > 0. Smaller is sharper and slower."""
-    near_plane: float = 0.05
-    """No sample closer to the camera than this (world units)."""
+    near_plane: Optional[float] = None
+    """No sample closer to the camera than this (world units). None: 0.05 for bounded scenes; for unbounded ones
+    with a focus region, the nearest camera's distance to that cube's front face
+    (:func:`poro_nerfstudio.scene.focus_near_plane`: 0.83 on dtu_scan65, 1.69 on horns), at least 0.05."""
     far_plane: float = 1000.0
     """No sample farther than this (world units); unbounded scenes are also limited by the grid's outer cascade."""
     background_color: Literal["auto", "white", "black", "random", "last_sample"] = "auto"
@@ -90,7 +94,9 @@ class PoroNerfactoModelConfig(ModelConfig):
     appearance_embedding_dim: int = 32
     """Size of the per-image appearance code, when it is on."""
     camera_optimizer_mode: Literal["auto", "off", "SO3xR3", "SE3"] = "auto"
-    """Camera pose refinement. auto: SO3xR3 for unbounded (real) captures, off for bounded synthetic ones."""
+    """Camera pose refinement. auto: off (nerfacto's default is SO3xR3). In a 10-minute CPU run on dtu_scan65 it
+    turned the training poses by up to 3.3 degrees in 150 s, and a training view rendered from its own pose fell from
+    21.1 to 16.2 dB: test views, which keep their poses, pay for the drift. Turn it on for poses you do not trust."""
     cone_angle: Optional[float] = None
     """Step growth with distance, ``delta = max(delta0, cone_angle * t)``. None: 0 for bounded scenes (uniform
     steps), 1/256 for unbounded ones (as instant-ngp). The compositing is step-aware, so results stay consistent."""
@@ -237,6 +243,10 @@ class PoroNerfactoModel(Model):
         if not self.bounded and cfg.focus_region and SCENE_REGION_KEY in metadata:
             aabb = torch.as_tensor(metadata[SCENE_REGION_KEY]).float().reshape(2, 3)
         self.register_buffer("region", aabb.clone(), persistent=False)
+        self.near_plane = cfg.near_plane
+        if self.near_plane is None:
+            data_near = float(metadata.get(SCENE_NEAR_KEY, 0.0)) if not self.bounded and cfg.focus_region else 0.0
+            self.near_plane = max(DEFAULT_NEAR_PLANE, data_near)
         diagonal = float((aabb[1] - aabb[0]).norm())
         self.delta0 = cfg.delta0 if cfg.delta0 is not None else diagonal / 512
         self.cone_angle = cfg.cone_angle if cfg.cone_angle is not None else (0.0 if self.bounded else 1.0 / 256)
@@ -247,7 +257,7 @@ class PoroNerfactoModel(Model):
         use_appearance = cfg.use_appearance_embedding if cfg.use_appearance_embedding is not None else not self.bounded
         camera_mode = cfg.camera_optimizer_mode
         if camera_mode == "auto":
-            camera_mode = "off" if self.bounded else "SO3xR3"
+            camera_mode = "off"
         self.camera_optimizer = CameraOptimizerConfig(mode=camera_mode).setup(
             num_cameras=self.num_train_data, device="cpu"
         )
@@ -347,7 +357,7 @@ class PoroNerfactoModel(Model):
 
         with torch.no_grad():
             t_min, t_max, hit = ray_aabb_intersect(rays_o, rays_d, self.march_aabb)
-            t_min = t_min.clamp(min=self.config.near_plane)
+            t_min = t_min.clamp(min=self.near_plane)
             t_max = torch.where(hit, t_max.clamp(max=self.config.far_plane), t_min)
             jitter = torch.rand(num_rays, device=device) if self.training else False
             t_starts, t_ends, ray_indices = march_rays(
@@ -462,7 +472,7 @@ class PoroNerfactoModel(Model):
             )
             loss_dict = {"mle_loss": per_ray.mean()}
         if self.training and self.config.distortion_loss_mult > 0:
-            spacing = lambda t: regularizers.piecewise_spacing(t, self.config.near_plane, self.config.far_plane)  # noqa: E731
+            spacing = lambda t: regularizers.piecewise_spacing(t, self.near_plane, self.config.far_plane)  # noqa: E731
             per_ray = regularizers.distortion_loss_packed(
                 samples["weights"], spacing(samples["t_starts"]), spacing(samples["t_ends"]), samples["ray_indices"],
                 samples["num_rays"],

@@ -6,7 +6,7 @@ at can lie well outside it: on LLFF's horns (forward-facing) the subject is 4.4 
 ``|x| in [1.7, 2]`` of the hash grid's domain, and the grid's finest cells sit among the cameras, where nothing is.
 :func:`focus_region` moves the finely resolved region onto what the cameras look at.
 
-Both functions read only camera poses and intrinsics, so a run and its ``ns-eval`` get the same answer.
+All of them read only camera poses and intrinsics, so a run and its ``ns-eval`` get the same answer.
 """
 
 from __future__ import annotations
@@ -19,6 +19,8 @@ SCENE_BOUNDED_KEY = "poro_scene_bounded"
 """Dataset metadata key (a bool): written by :class:`poro_nerfstudio.datamanager.PoroDataManager`, read by the model."""
 SCENE_REGION_KEY = "poro_scene_region"
 """Dataset metadata key (a 2x3 tensor, :func:`focus_region`): written by the datamanager, read by the model."""
+SCENE_NEAR_KEY = "poro_scene_near"
+"""Dataset metadata key (a float, :func:`focus_near_plane`): written by the datamanager, read by the model."""
 MIN_FRONT_FRACTION = 0.9
 """:func:`focus_region` trusts the focus point when at least this fraction of cameras look towards it."""
 
@@ -78,3 +80,21 @@ def focus_region(
         return fallback.clone()
     half = (f - origins).norm(dim=-1).median() * tan_half_fov.median()
     return torch.stack([f - half, f + half])
+
+
+def focus_near_plane(camera_to_worlds: Float[Tensor, "n 3 4"], region: Float[Tensor, "2 3"], fallback: bool) -> float:
+    """How far in front of the cameras the scene starts, for an unbounded scene with a focus region: the nearest
+    camera's distance to the region's centre less its half-size (0 when the region is the ``fallback`` box).
+
+    Nothing a camera sees is assumed nearer than the front face of the cube it looks at. Without this, a random
+    background lets the first steps paint each training image on an opaque layer just in front of its camera, where
+    no other view constrains it (dtu_scan65: weight at 0.2-0.4 units from the cameras, the skull 1.15 away).
+
+    Example: horns, focus region half-size 2.66 at 4.35-4.72 from the cameras: 1.69 (LLFF's own near bound for
+    horns, scaled the same way, is 1.84).
+    """
+    if fallback:
+        return 0.0
+    centre, half = (region[0] + region[1]) / 2, float(region[1, 0] - region[0, 0]) / 2
+    nearest = float((camera_to_worlds[:, :3, 3] - centre).norm(dim=-1).min())
+    return max(0.0, nearest - half)

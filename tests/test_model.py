@@ -17,7 +17,7 @@ from torch import Tensor, nn
 from nerfstudio.cameras.rays import RayBundle
 from nerfstudio.data.scene_box import SceneBox
 
-from poro_nerfstudio.scene import SCENE_BOUNDED_KEY, SCENE_REGION_KEY
+from poro_nerfstudio.scene import SCENE_BOUNDED_KEY, SCENE_NEAR_KEY, SCENE_REGION_KEY
 from poro_nerfstudio.model import PoroNerfactoModelConfig
 
 BOX = 1.5  # the Blender scene box, [-1.5, 1.5]^3
@@ -204,6 +204,14 @@ def test_unbounded_field_and_grid_follow_the_focus_region():
         scene_box=scene_box, num_train_data=4, metadata={SCENE_BOUNDED_KEY: False, SCENE_REGION_KEY: region}
     )
     torch.testing.assert_close(off.occupancy_grid.aabbs[0], scene_box.aabb.flatten())
+    near = PoroNerfactoModelConfig().setup(
+        scene_box=scene_box, num_train_data=4,
+        metadata={SCENE_BOUNDED_KEY: False, SCENE_REGION_KEY: region, SCENE_NEAR_KEY: 0.83},
+    )
+    assert near.near_plane == 0.83 and off.near_plane == 0.05
+    assert PoroNerfactoModelConfig(near_plane=0.2).setup(
+        scene_box=scene_box, num_train_data=4, metadata={SCENE_BOUNDED_KEY: False, SCENE_NEAR_KEY: 0.83}
+    ).near_plane == 0.2
 
 
 def test_sample_budget_caps_samples_and_keeps_a_smooth_composite():

@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from poro_nerfstudio.scene import cameras_outside_box, focus_point, focus_region
+from poro_nerfstudio.scene import cameras_outside_box, focus_near_plane, focus_point, focus_region
 
 
 def look_at(origins: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -57,3 +57,13 @@ def test_cameras_outside_box():
     box = torch.tensor([[-1.0] * 3, [1.0] * 3])
     assert cameras_outside_box(torch.tensor([[2.0, 0, 0], [0, -3.0, 0]]), box)
     assert not cameras_outside_box(torch.tensor([[2.0, 0, 0], [0, 0.5, 0]]), box)
+
+
+def test_near_plane_is_the_front_face_of_the_region():
+    target = torch.tensor([0.0, 5.0, 0.0])
+    origins = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [-1.0, 0.0, 0.3]])
+    c2w = look_at(origins, target)
+    region = focus_region(c2w, torch.full((3,), 0.6), torch.tensor([[-1.0] * 3, [1.0] * 3]))
+    half = float(region[1, 0] - region[0, 0]) / 2
+    assert abs(focus_near_plane(c2w, region, fallback=False) - (5.0 - half)) < 1e-4  # the camera at the origin
+    assert focus_near_plane(c2w, region, fallback=True) == 0.0
