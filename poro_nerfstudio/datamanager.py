@@ -18,6 +18,7 @@ from typing import Type
 
 import torch
 
+from nerfstudio.cameras.cameras import CameraType
 from nerfstudio.data.datamanagers.base_datamanager import VanillaDataManager, VanillaDataManagerConfig
 
 from poro_nerfstudio.scene import (
@@ -38,15 +39,20 @@ class PoroDataManagerConfig(VanillaDataManagerConfig):
 
 
 class PoroDataManager(VanillaDataManager):
-    """``VanillaDataManager`` that writes ``poro_scene_bounded`` and ``poro_scene_region`` into the training metadata."""
+    """``VanillaDataManager`` that writes ``poro_scene_bounded``, ``poro_scene_region`` and ``poro_scene_near`` into
+    the training dataset's metadata."""
 
     def create_train_dataset(self):
         dataset = super().create_train_dataset()
         cameras = dataset.cameras
         aabb = dataset.scene_box.aabb.float()
         dataset.metadata[SCENE_BOUNDED_KEY] = cameras_outside_box(cameras.camera_to_worlds[:, :3, 3], aabb)
-        tan_half_fov = torch.maximum(cameras.cx / cameras.fx, cameras.cy / cameras.fy).reshape(-1)
-        region = focus_region(cameras.camera_to_worlds.float(), tan_half_fov.float(), aabb)
+        half_width = torch.maximum(cameras.cx, cameras.width - cameras.cx) / cameras.fx
+        half_height = torch.maximum(cameras.cy, cameras.height - cameras.cy) / cameras.fy
+        tan_half_fov = torch.maximum(half_width, half_height).reshape(-1).float()
+        perspective = bool((cameras.camera_type == CameraType.PERSPECTIVE.value).all())
+        # The focus region reads pinhole fields of view; other camera models keep the parser's box.
+        region = focus_region(cameras.camera_to_worlds.float(), tan_half_fov, aabb) if perspective else aabb.clone()
         dataset.metadata[SCENE_REGION_KEY] = region
         dataset.metadata[SCENE_NEAR_KEY] = focus_near_plane(
             cameras.camera_to_worlds.float(), region, fallback=bool(torch.equal(region, aabb))

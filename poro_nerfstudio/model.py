@@ -4,7 +4,8 @@ One training step, for a batch of rays:
 
 1. intersect the rays with the scene box (bounded scenes) or the outer cascade of the occupancy grid (unbounded);
 2. march each ray on the ``delta0`` lattice, jittered in training, keeping only samples whose midpoints fall in
-   occupied cells of the occupancy grid (:mod:`poro_nerfstudio.occupancy`);
+   occupied cells of the occupancy grid (:mod:`poro_nerfstudio.occupancy`); a ray with more samples than
+   ``max_samples_per_ray`` keeps one per run of consecutive samples, with the run's length (``thin_samples``);
 3. early termination: a no-grad pass of the rho head finds where each ray's transmittance falls below
    ``early_stop_eps``; the samples after that are dropped before anything is differentiated;
 4. the rho head (with grad) gives the logits ``a`` of the survivors, and the colour head runs on the survivors only;
@@ -55,12 +56,13 @@ class PoroNerfactoModelConfig(ModelConfig):
     ================================  ===================  ====================  ==========================================
     contraction (``bounded``)         off                  nerfacto's (inf norm) the data's extent
     finely resolved cube              the scene box        ``focus_region``      what the cameras look at
-    ``near_plane``                    0.05                 the cube's front face dtu_scan65: no wall before the cameras
+    ``near_plane``                    0.05                 distance to the cube  dtu_scan65: no wall before the cameras
     ``grid_levels``                   1                    4 (box x 8)           nerfacc's cascade for unbounded scenes
     ``cone_angle``                    0                    1/256                 instant-ngp
     appearance codes                  off                  on                    nerfacto's real-capture default
     ``background_color``              white                random                horns, 300 s: +1.4 dB over white
     ``min_weight``                    0                    1e-3                  nerfacc's ``alpha_thre``'s role
+    ``max_samples_per_ray``           0 (no budget)        48                    horns: 10 s per step without it
     ================================  ===================  ====================  ==========================================
 
     The training length follows the data too (``PoroTrainerConfig.train_epochs``).
@@ -76,8 +78,8 @@ class PoroNerfactoModelConfig(ModelConfig):
     None: the scene box diagonal / 512 (0.0101 for the Blender box). Must be > 0. Smaller is sharper and slower."""
     near_plane: Optional[float] = None
     """No sample closer to the camera than this (world units). None: 0.05 for bounded scenes; for unbounded ones
-    with a focus region, the nearest camera's distance to that cube's front face
-    (:func:`poro_nerfstudio.scene.focus_near_plane`: 0.83 on dtu_scan65, 1.69 on horns), at least 0.05."""
+    with a focus region, the smallest distance from a camera to that cube
+    (:func:`poro_nerfstudio.scene.focus_near_plane`: 0.59 on dtu_scan65, 1.54 on horns), at least 0.05."""
     far_plane: float = 1000.0
     """No sample farther than this (world units); unbounded scenes are also limited by the grid's outer cascade."""
     background_color: Literal["auto", "white", "black", "random", "last_sample"] = "auto"
@@ -161,11 +163,12 @@ class PoroNerfactoModelConfig(ModelConfig):
     (:mod:`poro_nerfstudio.sample_selection`); 0 keeps them. None: 0 for bounded scenes, 1e-3 for unbounded ones,
     where it drops the faint tail of each ray that matters little to its pixel (nerfacc's ``alpha_thre`` plays the
     same part)."""
-    max_samples_per_ray: int = 48
+    max_samples_per_ray: Optional[int] = None
     """Sample budget per ray, before termination (:func:`poro_nerfstudio.sample_selection.thin_samples`): a ray
     that marches through more occupied steps keeps one in every ``ceil(N / budget)``, standing for its run, a
     coarser quadrature of the same ray. It binds while the occupancy grid is dense (an unbounded scene's first
-    minutes: 600 steps per ray on horns); 0 disables it."""
+    minutes: 360-665 steps per ray on horns, 10 s per step without it). 0 disables it. None: 48 for unbounded
+    scenes (nerfacto's number of NeRF samples), 0 for bounded ones (their grid carves within seconds)."""
     early_stop_eps: float = 1e-4
     """Drop the samples after a ray's transmittance falls below this (nerfacc's early-stop value). 0 disables it."""
     distortion_loss_mult: float = 0.0
@@ -215,7 +218,7 @@ class PoroNerfactoModelConfig(ModelConfig):
             raise ValueError(f"--pipeline.model.distortion-loss-mult must be >= 0, got {self.distortion_loss_mult}.")
         if not 0 <= self.early_stop_eps < 1:
             raise ValueError(f"--pipeline.model.early-stop-eps must be in [0, 1), got {self.early_stop_eps}.")
-        if self.max_samples_per_ray < 0:
+        if self.max_samples_per_ray is not None and self.max_samples_per_ray < 0:
             raise ValueError(f"--pipeline.model.max-samples-per-ray must be >= 0 (0: no budget), got {self.max_samples_per_ray}.")
         if self.occ_update_every < 1 or self.grid_resolution < 1:
             raise ValueError("--pipeline.model.occ-update-every and --pipeline.model.grid-resolution must be >= 1.")
@@ -242,7 +245,8 @@ class PoroNerfactoModel(Model):
         aabb = self.scene_box.aabb.float()
         if not self.bounded and cfg.focus_region and SCENE_REGION_KEY in metadata:
             aabb = torch.as_tensor(metadata[SCENE_REGION_KEY]).float().reshape(2, 3)
-        self.register_buffer("region", aabb.clone(), persistent=False)
+        self._setup_region = aabb.clone()
+        self.register_load_state_dict_post_hook(PoroNerfactoModel._check_loaded_region)
         self.near_plane = cfg.near_plane
         if self.near_plane is None:
             data_near = float(metadata.get(SCENE_NEAR_KEY, 0.0)) if not self.bounded and cfg.focus_region else 0.0
@@ -254,6 +258,8 @@ class PoroNerfactoModel(Model):
         if self.background_color == "auto":
             self.background_color = "white" if self.bounded else "random"
         self.min_weight = cfg.min_weight if cfg.min_weight is not None else (0.0 if self.bounded else 1e-3)
+        budget = cfg.max_samples_per_ray
+        self.max_samples_per_ray = budget if budget is not None else (0 if self.bounded else 48)
         use_appearance = cfg.use_appearance_embedding if cfg.use_appearance_embedding is not None else not self.bounded
         camera_mode = cfg.camera_optimizer_mode
         if camera_mode == "auto":
@@ -296,6 +302,19 @@ class PoroNerfactoModel(Model):
             from torchmetrics.image.lpip import LearnedPerceptualImagePatchSimilarity
 
             self._lpips["net"] = LearnedPerceptualImagePatchSimilarity(normalize=True)
+
+    @staticmethod
+    def _check_loaded_region(module: "PoroNerfactoModel", incompatible_keys) -> None:
+        """A checkpoint's field box must be the one this setup derived from the data (``delta0``, the marcher's
+        bounds and the near plane follow from it and are not saved)."""
+        loaded = module.field.aabb
+        if not torch.allclose(loaded.cpu(), module._setup_region.cpu(), atol=1e-5):
+            raise ValueError(
+                f"This checkpoint's scene region {loaded.flatten().tolist()} differs from the one derived from the "
+                f"data now {module._setup_region.flatten().tolist()}: it was trained with other data or an older "
+                "poro-nerfacto. Load it with the data it was trained on; checkpoints of unbounded scenes from before "
+                "the focus region need --pipeline.model.focus-region False."
+            )
 
     # -- nerfstudio hooks -------------------------------------------------------------------------------------------
     def get_param_groups(self) -> Dict[str, List[Parameter]]:
@@ -370,7 +389,7 @@ class PoroNerfactoModel(Model):
             deltas = t_ends - t_starts
             t_mids = (t_starts + t_ends) / 2
             thinned = thin_samples(
-                ray_indices, t_starts, t_ends, num_rays, self.config.max_samples_per_ray, jitter=self.training
+                ray_indices, t_starts, t_ends, num_rays, self.max_samples_per_ray, jitter=self.training
             )
             if thinned is not None:
                 rep, deltas, t_starts, t_ends = thinned

@@ -23,6 +23,10 @@ SCENE_NEAR_KEY = "poro_scene_near"
 """Dataset metadata key (a float, :func:`focus_near_plane`): written by the datamanager, read by the model."""
 MIN_FRONT_FRACTION = 0.9
 """:func:`focus_region` trusts the focus point when at least this fraction of cameras look towards it."""
+MIN_AXIS_SPREAD = 3e-3
+""":func:`focus_point` trusts the focus point when the smallest eigenvalue of ``mean_i (I - d_i d_i^T)`` (the mean
+squared sine of the axes' angle to that eigenvector) is at least this: about 3 degrees of spread. Nearly parallel
+axes meet wherever pose noise puts them. horns: 0.017 (14 degrees of spread), dtu_scan65: 0.31."""
 
 
 def cameras_outside_box(camera_origins: Float[Tensor, "n 3"], aabb: Float[Tensor, "2 3"]) -> bool:
@@ -40,15 +44,16 @@ def focus_point(
     .. math:: f = \\arg\\min_x \\sum_i \\|(I - d_i d_i^T)(x - o_i)\\|^2
               = \\Big(\\sum_i P_i\\Big)^{-1} \\sum_i P_i o_i, \\qquad P_i = I - d_i d_i^T
 
-    (nerfstudio's ``focus`` centring does the same). Solved in float64. Breaks when every axis is parallel (the
-    3x3 system is singular): then the mean origin is returned with a facing fraction of 0.
+    (nerfstudio's ``focus`` centring does the same). Solved in float64. When the axes are (nearly) parallel the
+    point is ill-determined (smallest eigenvalue of ``sum_i P_i / n`` below :data:`MIN_AXIS_SPREAD`): then the mean
+    origin is returned with a facing fraction of 0, so :func:`focus_region` falls back.
     """
     o = origins.double()
     d = torch.nn.functional.normalize(directions.double(), dim=-1)
-    projectors = torch.eye(3, dtype=torch.float64) - d[:, :, None] * d[:, None, :]
+    projectors = torch.eye(3, dtype=torch.float64, device=o.device) - d[:, :, None] * d[:, None, :]
     a = projectors.sum(dim=0)
     b = (projectors @ o[:, :, None]).sum(dim=0)[:, 0]
-    if torch.linalg.matrix_rank(a) < 3:
+    if float(torch.linalg.eigvalsh(a / o.shape[0])[0]) < MIN_AXIS_SPREAD:
         return origins.mean(dim=0), origins.new_zeros(())
     f = torch.linalg.solve(a, b)
     facing = (((f - o) * d).sum(dim=-1) > 0).double().mean()
@@ -83,18 +88,24 @@ def focus_region(
 
 
 def focus_near_plane(camera_to_worlds: Float[Tensor, "n 3 4"], region: Float[Tensor, "2 3"], fallback: bool) -> float:
-    """How far in front of the cameras the scene starts, for an unbounded scene with a focus region: the nearest
-    camera's distance to the region's centre less its half-size (0 when the region is the ``fallback`` box).
+    """How far in front of the cameras the scene starts, for an unbounded scene with a focus region: the smallest
+    distance from a camera to the region's cube (0 when a camera is inside it, or when the region is the
+    ``fallback`` box).
 
-    Nothing a camera sees is assumed nearer than the front face of the cube it looks at. Without this, a random
-    background lets the first steps paint each training image on an opaque layer just in front of its camera, where
-    no other view constrains it (dtu_scan65: weight at 0.2-0.4 units from the cameras, the skull 1.15 away).
+    .. math:: t_{near} = \min_i \big\| \max(lo - o_i, 0) + \max(o_i - hi, 0) \big\|
 
-    Example: horns, focus region half-size 2.66 at 4.35-4.72 from the cameras: 1.69 (LLFF's own near bound for
-    horns, scaled the same way, is 1.84).
+    Nothing a camera sees is assumed nearer than the cube it looks at. Without this, a random background lets the
+    first steps paint each training image on an opaque layer just in front of its camera, where no other view
+    constrains it (dtu_scan65: weight at 0.2-0.4 units from the cameras, the skull 1.15 away). Where it breaks:
+    content nearer to a camera than the cube (a floor running under the cameras) is clipped; pass
+    ``--pipeline.model.near-plane`` then.
+
+    Example: horns, a cube of half-size 2.66 whose front face is 1.54-1.9 units from the cameras: 1.54 (LLFF's own
+    near bound for horns, scaled the same way, is 1.84).
     """
     if fallback:
         return 0.0
-    centre, half = (region[0] + region[1]) / 2, float(region[1, 0] - region[0, 0]) / 2
-    nearest = float((camera_to_worlds[:, :3, 3] - centre).norm(dim=-1).min())
-    return max(0.0, nearest - half)
+    origins = camera_to_worlds[:, :3, 3]
+    lo, hi = region[0].to(origins), region[1].to(origins)
+    outside = (lo - origins).clamp(min=0) + (origins - hi).clamp(min=0)
+    return float(outside.norm(dim=-1).min())

@@ -168,6 +168,7 @@ def test_per_scene_defaults(bounded):
         if bounded
         else dict(background_color="random", min_weight=1e-3, distortion_loss_mult=0.0, cone_angle=1 / 256, levels=4)
     )
+    assert model.max_samples_per_ray == (0 if bounded else 48)
     got = dict(background_color=model.background_color, min_weight=model.min_weight,
                distortion_loss_mult=model.config.distortion_loss_mult, cone_angle=model.cone_angle,
                levels=model.occupancy_grid.levels)  # fmt: skip
@@ -224,3 +225,15 @@ def test_sample_budget_caps_samples_and_keeps_a_smooth_composite():
     assert a["samples_per_ray"].max() > 200 and b["samples_per_ray"].max() <= 32
     torch.testing.assert_close(b["accumulation"], a["accumulation"], atol=0.02, rtol=0)
     torch.testing.assert_close(b["rgb"], a["rgb"], atol=0.03, rtol=0)
+
+
+def test_a_checkpoint_from_another_region_is_refused():
+    """delta0, the marcher's bounds and the near plane follow from the region: loading another one must fail loudly."""
+    scene_box = SceneBox(aabb=torch.tensor([[-1.0] * 3, [1.0] * 3]))
+    meta = lambda lo: {SCENE_BOUNDED_KEY: False, SCENE_REGION_KEY: torch.tensor([[lo] * 3, [lo + 2.0] * 3])}  # noqa: E731
+    a = PoroNerfactoModelConfig().setup(scene_box=scene_box, num_train_data=4, metadata=meta(3.0))
+    same = PoroNerfactoModelConfig().setup(scene_box=scene_box, num_train_data=4, metadata=meta(3.0))
+    same.load_state_dict(a.state_dict())
+    other = PoroNerfactoModelConfig().setup(scene_box=scene_box, num_train_data=4, metadata=meta(0.0))
+    with pytest.raises(ValueError, match="focus-region False"):
+        other.load_state_dict(a.state_dict())

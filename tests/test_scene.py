@@ -59,11 +59,21 @@ def test_cameras_outside_box():
     assert not cameras_outside_box(torch.tensor([[2.0, 0, 0], [0, 0.5, 0]]), box)
 
 
-def test_near_plane_is_the_front_face_of_the_region():
-    target = torch.tensor([0.0, 5.0, 0.0])
-    origins = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [-1.0, 0.0, 0.3]])
-    c2w = look_at(origins, target)
-    region = focus_region(c2w, torch.full((3,), 0.6), torch.tensor([[-1.0] * 3, [1.0] * 3]))
-    half = float(region[1, 0] - region[0, 0]) / 2
-    assert abs(focus_near_plane(c2w, region, fallback=False) - (5.0 - half)) < 1e-4  # the camera at the origin
-    assert focus_near_plane(c2w, region, fallback=True) == 0.0
+def test_near_plane_is_the_distance_to_the_region():
+    """The smallest camera-to-cube distance, on and off the axes; 0 for a camera inside the cube."""
+    region = torch.tensor([[-1.0, 4.0, -1.0], [1.0, 6.0, 1.0]])
+    pose = lambda origins: look_at(torch.tensor(origins), torch.tensor([0.0, 5.0, 0.0]))  # noqa: E731
+    assert abs(focus_near_plane(pose([[0.0, 0.0, 0.0]]), region, fallback=False) - 4.0) < 1e-5
+    diagonal = pose([[3.0, 2.0, 3.0], [4.0, 0.0, 0.0]])  # off the axes: (2, 2, 2) from the corner, and (3, 4, 0)
+    assert abs(focus_near_plane(diagonal, region, fallback=False) - 12**0.5) < 1e-5
+    assert focus_near_plane(pose([[0.5, 4.5, 0.0], [0.0, 0.0, 0.0]]), region, fallback=False) == 0.0
+    assert focus_near_plane(pose([[0.0, 0.0, 0.0]]), region, fallback=True) == 0.0
+
+
+def test_nearly_parallel_axes_fall_back_to_the_box():
+    """A forward-facing rig whose axes are parallel up to pose noise has no trustworthy focus point."""
+    g = torch.Generator().manual_seed(0)
+    origins = torch.cat([torch.rand(20, 1, generator=g) * 2 - 1, torch.zeros(20, 1), torch.rand(20, 1, generator=g)], -1)
+    targets = origins + torch.tensor([0.0, 10.0, 0.0]) + 0.05 * torch.randn(20, 3, generator=g)  # ~0.3 deg of noise
+    box = torch.tensor([[-1.0] * 3, [1.0] * 3])
+    torch.testing.assert_close(focus_region(look_at(origins, targets), torch.full((20,), 0.6), box), box)
