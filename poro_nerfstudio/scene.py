@@ -92,7 +92,7 @@ def focus_near_plane(camera_to_worlds: Float[Tensor, "n 3 4"], region: Float[Ten
     distance from a camera to the region's cube (0 when a camera is inside it, or when the region is the
     ``fallback`` box).
 
-    .. math:: t_{near} = \min_i \big\| \max(lo - o_i, 0) + \max(o_i - hi, 0) \big\|
+    .. math:: t_{near} = \\min_i \\big\\| \\max(lo - o_i, 0) + \\max(o_i - hi, 0) \\big\\|
 
     Nothing a camera sees is assumed nearer than the cube it looks at. Without this, a random background lets the
     first steps paint each training image on an opaque layer just in front of its camera, where no other view

@@ -462,7 +462,8 @@ def test_property_empty_sample_changes_nothing(logits, where, how):
 
     Unchanged up to a few ulps, not bit for bit: inserting a sample shifts the others to other SIMD lanes of the
     vectorised scan and ``exp``, which round differently (seen on a clean CI machine: a 1-ulp change at 3.6e-8 in
-    float32). The tolerance is 4 ulps of each dtype, far below any real change an empty sample could make.
+    float32; 5.4e-7 relative on an 18-sample ray in float32 elsewhere). The tolerance is 4 ulps of each dtype per
+    sample of the ray, far below any real change an empty sample could make.
     """
     a = torch.from_numpy(logits)
     where = min(where, a.shape[-1])
@@ -473,7 +474,7 @@ def test_property_empty_sample_changes_nothing(logits, where, how):
     for dtype in (F64, torch.float32):
         w, t = weights_from_logits(a.to(dtype), deltas.to(dtype))
         w2, t2 = weights_from_logits(a2.to(dtype), d2.to(dtype))
-        ulps = 4 * torch.finfo(dtype).eps
+        ulps = 4 * torch.finfo(dtype).eps * a2.shape[-1]  # the scan's rounding grows with the ray's length
         torch.testing.assert_close(torch.cat([w2[:, :where], w2[:, where + 1 :]], -1), w, rtol=ulps, atol=0.0)
         torch.testing.assert_close(torch.cat([t2[:, :where], t2[:, where + 1 :]], -1), t, rtol=ulps, atol=0.0)
         assert (w2[:, where] == 0).all()
