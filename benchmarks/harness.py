@@ -978,9 +978,19 @@ def plot_panels(path: Path, title: str, panels: Sequence[Dict[str, Any]]) -> Non
 
 def protocol_notes(specs: Sequence[RunSpec]) -> List[str]:
     """The lines every report states: the protocol, the views and points of each method, and what was changed."""
-    notes = [
-        "protocol: Blender scenes, white background, every 8th test view (25 views, r_0, r_8, ..., r_192), the same "
-        "views for every method; a method evaluated on fewer views uses an evenly spaced subset of them",
+    real = [spec for spec in specs if is_real_capture(spec.scene)]
+    notes = []
+    if len(real) < len(specs):
+        notes.append(
+            "protocol (Blender scenes): white background, every 8th test view (25 views, r_0, r_8, ..., r_192), the "
+            "same views for every method; a method evaluated on fewer views uses an evenly spaced subset of them"
+        )
+    if real:
+        notes.append(
+            "protocol (real captures): the json's test images, nerfstudio-data's own scale and orientation, no "
+            "background colour; a method evaluated on fewer views uses an evenly spaced subset of them"
+        )
+    notes += [
         "timing: training only (one iteration: pipeline.train, callbacks, train_iteration), single process; "
         "evaluation, checkpoints and setup are off the clock",
     ]
@@ -991,7 +1001,8 @@ def protocol_notes(specs: Sequence[RunSpec]) -> List[str]:
         seen.add(spec.method)
         rays = spec.rays_per_batch or "the method's own"
         notes.append(f"{spec.method}: points {', '.join(f'{p:g}' for p in spec.points)} {spec.unit}, "
-                     f"{spec.eval_views} of {PROTOCOL_VIEWS} views, rays per batch {rays}, device {spec.device}")
+                     f"{spec.eval_views} of {'the test' if is_real_capture(spec.scene) else PROTOCOL_VIEWS} views, "
+                     f"rays per batch {rays}, device {spec.device}")
     if any(m in seen for m in NERFACTO_METHODS):
         notes += [LPIPS_NOTE, DATAMANAGER_NOTE + "; pipeline.model.implementation = torch; mixed_precision off"]
     if "nerfacto-tuned" in seen:
