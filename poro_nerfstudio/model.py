@@ -253,14 +253,12 @@ class PoroNerfactoModel(Model):
             self.near_plane = max(DEFAULT_NEAR_PLANE, data_near)
         diagonal = float((aabb[1] - aabb[0]).norm())
         self.delta0 = cfg.delta0 if cfg.delta0 is not None else diagonal / 512
-        self.cone_angle = cfg.cone_angle if cfg.cone_angle is not None else (0.0 if self.bounded else 1.0 / 256)
-        self.background_color = cfg.background_color
-        if self.background_color == "auto":
-            self.background_color = "white" if self.bounded else "random"
-        self.min_weight = cfg.min_weight if cfg.min_weight is not None else (0.0 if self.bounded else 1e-3)
-        budget = cfg.max_samples_per_ray
-        self.max_samples_per_ray = budget if budget is not None else (0 if self.bounded else 48)
-        use_appearance = cfg.use_appearance_embedding if cfg.use_appearance_embedding is not None else not self.bounded
+        self.cone_angle = self._per_scene(cfg.cone_angle, 0.0, 1.0 / 256)
+        background = None if cfg.background_color == "auto" else cfg.background_color
+        self.background_color = self._per_scene(background, "white", "random")
+        self.min_weight = self._per_scene(cfg.min_weight, 0.0, 1e-3)
+        self.max_samples_per_ray = self._per_scene(cfg.max_samples_per_ray, 0, 48)
+        use_appearance = self._per_scene(cfg.use_appearance_embedding, False, True)
         camera_mode = cfg.camera_optimizer_mode
         if camera_mode == "auto":
             camera_mode = "off"
@@ -284,7 +282,7 @@ class PoroNerfactoModel(Model):
             appearance_embedding_dim=cfg.appearance_embedding_dim,
             logit_bias=initial_logit(diagonal, self.delta0, cfg.init_accumulation),
         )
-        levels = cfg.grid_levels if cfg.grid_levels is not None else (1 if self.bounded else 4)
+        levels = self._per_scene(cfg.grid_levels, 1, 4)
         self.occupancy_grid = OccupancyGrid(aabb=aabb.flatten(), resolution=cfg.grid_resolution, levels=levels)
         # The marcher's outer bound: the scene box, or the grid's outermost cascade (2^(levels-1) times the box).
         centre, half = (aabb[0] + aabb[1]) / 2, (aabb[1] - aabb[0]) / 2 * 2 ** (levels - 1)
@@ -302,6 +300,12 @@ class PoroNerfactoModel(Model):
             from torchmetrics.image.lpip import LearnedPerceptualImagePatchSimilarity
 
             self._lpips["net"] = LearnedPerceptualImagePatchSimilarity(normalize=True)
+
+    def _per_scene(self, value, bounded, unbounded):
+        """``value`` when the user set it (not None), else the default of the class docstring's table for this scene."""
+        if value is not None:
+            return value
+        return bounded if self.bounded else unbounded
 
     @staticmethod
     def _check_loaded_region(module: "PoroNerfactoModel", incompatible_keys) -> None:

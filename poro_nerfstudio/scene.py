@@ -11,9 +11,13 @@ All of them read only camera poses and intrinsics, so a run and its ``ns-eval`` 
 
 from __future__ import annotations
 
+from typing import Any, Dict, Optional
+
 import torch
 from jaxtyping import Float
 from torch import Tensor
+
+from nerfstudio.cameras.cameras import Cameras, CameraType
 
 SCENE_BOUNDED_KEY = "poro_scene_bounded"
 """Dataset metadata key (a bool): written by :class:`poro_nerfstudio.datamanager.PoroDataManager`, read by the model."""
@@ -60,20 +64,42 @@ def focus_point(
     return f.to(origins.dtype), facing.to(origins.dtype)
 
 
+def describe_scene(cameras: Cameras, aabb: Float[Tensor, "2 3"]) -> Dict[str, Any]:
+    """The dataset metadata the model reads, from the training cameras and the parser's scene box:
+
+    - :data:`SCENE_BOUNDED_KEY`: :func:`cameras_outside_box`;
+    - :data:`SCENE_REGION_KEY`: :func:`focus_region`, or ``aabb`` when there is no trusted focus point or the
+      cameras are not all pinhole (the region reads pinhole fields of view);
+    - :data:`SCENE_NEAR_KEY`: :func:`focus_near_plane` of that region, or 0 when the region is ``aabb``.
+
+    Each camera's larger half-field-of-view tangent is ``max(cx, W - cx) / fx`` or ``max(cy, H - cy) / fy``.
+    """
+    aabb = aabb.float()
+    camera_to_worlds = cameras.camera_to_worlds.float()
+    half_width = torch.maximum(cameras.cx, cameras.width - cameras.cx) / cameras.fx
+    half_height = torch.maximum(cameras.cy, cameras.height - cameras.cy) / cameras.fy
+    tan_half_fov = torch.maximum(half_width, half_height).reshape(-1).float()
+    perspective = bool((cameras.camera_type == CameraType.PERSPECTIVE.value).all())
+    region = focus_region(camera_to_worlds, tan_half_fov) if perspective else None
+    return {
+        SCENE_BOUNDED_KEY: cameras_outside_box(camera_to_worlds[:, :3, 3], aabb),
+        SCENE_REGION_KEY: aabb.clone() if region is None else region,
+        SCENE_NEAR_KEY: 0.0 if region is None else focus_near_plane(camera_to_worlds, region),
+    }
+
+
 def focus_region(
-    camera_to_worlds: Float[Tensor, "n 3 4"],
-    tan_half_fov: Float[Tensor, "n"],
-    fallback: Float[Tensor, "2 3"],
-) -> Float[Tensor, "2 3"]:
-    """The cube the field resolves finely in an unbounded scene (contraction maps everything outside it).
+    camera_to_worlds: Float[Tensor, "n 3 4"], tan_half_fov: Float[Tensor, "n"]
+) -> Optional[Float[Tensor, "2 3"]]:
+    """The cube the field resolves finely in an unbounded scene (contraction maps everything outside it), or None.
 
     When the cameras look at a common point ``f`` (:func:`focus_point`; at least :data:`MIN_FRONT_FRACTION` of them
     facing it), the cube is centred on ``f`` with half-size ``median_i |f - o_i| * median_i tan(fov_i / 2)``: the
     half-width of a median camera's view at the focus distance, so the subject of a forward-facing capture or an
-    orbit falls inside it. Otherwise (cameras inside a room looking out), ``fallback``: the parser's scene box,
-    which holds the cameras.
+    orbit falls inside it. Otherwise (cameras inside a room looking out, nearly parallel axes) None: the caller
+    keeps the parser's scene box, which holds the cameras.
 
-    ``tan_half_fov`` is each camera's larger half-field-of-view tangent, ``max(cx / fx, cy / fy)``.
+    ``tan_half_fov`` is each camera's larger half-field-of-view tangent.
 
     Example: horns under nerfstudio-data's scaling: f = (-0.18, 4.45, -0.01), 4.45 units from the cameras,
     tan = 252 / 421 = 0.60, so the cube is f +- 2.66 (the parser's box [-1, 1]^3 holds the cameras, not the horns).
@@ -82,15 +108,14 @@ def focus_region(
     directions = -camera_to_worlds[:, :3, 2]  # OpenGL cameras look along -z
     f, facing = focus_point(origins, directions)
     if float(facing) < MIN_FRONT_FRACTION:
-        return fallback.clone()
+        return None
     half = (f - origins).norm(dim=-1).median() * tan_half_fov.median()
     return torch.stack([f - half, f + half])
 
 
-def focus_near_plane(camera_to_worlds: Float[Tensor, "n 3 4"], region: Float[Tensor, "2 3"], fallback: bool) -> float:
+def focus_near_plane(camera_to_worlds: Float[Tensor, "n 3 4"], region: Float[Tensor, "2 3"]) -> float:
     """How far in front of the cameras the scene starts, for an unbounded scene with a focus region: the smallest
-    distance from a camera to the region's cube (0 when a camera is inside it, or when the region is the
-    ``fallback`` box).
+    distance from a camera to the region's cube (0 when a camera is inside it).
 
     .. math:: t_{near} = \\min_i \\big\\| \\max(lo - o_i, 0) + \\max(o_i - hi, 0) \\big\\|
 
@@ -103,8 +128,6 @@ def focus_near_plane(camera_to_worlds: Float[Tensor, "n 3 4"], region: Float[Ten
     Example: horns, a cube of half-size 2.66 whose front face is 1.54-1.9 units from the cameras: 1.54 (LLFF's own
     near bound for horns, scaled the same way, is 1.84).
     """
-    if fallback:
-        return 0.0
     origins = camera_to_worlds[:, :3, 3]
     lo, hi = region[0].to(origins), region[1].to(origins)
     outside = (lo - origins).clamp(min=0) + (origins - hi).clamp(min=0)

@@ -6,7 +6,18 @@ import math
 
 import torch
 
-from poro_nerfstudio.scene import cameras_outside_box, focus_near_plane, focus_point, focus_region
+from nerfstudio.cameras.cameras import Cameras, CameraType
+
+from poro_nerfstudio.scene import (
+    SCENE_BOUNDED_KEY,
+    SCENE_NEAR_KEY,
+    SCENE_REGION_KEY,
+    cameras_outside_box,
+    describe_scene,
+    focus_near_plane,
+    focus_point,
+    focus_region,
+)
 
 
 def look_at(origins: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -18,6 +29,29 @@ def look_at(origins: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return torch.stack([right, true_up, -forward, origins], dim=-1)
 
 
+def pinhole_cameras(c2w: torch.Tensor, camera_type: CameraType = CameraType.PERSPECTIVE) -> Cameras:
+    """nerfstudio cameras at these poses: 100x80 px, fx = fy = 100, centred principal point."""
+    return Cameras(camera_to_worlds=c2w, fx=100.0, fy=100.0, cx=50.0, cy=40.0, width=100, height=80,
+                   camera_type=camera_type)
+
+
+def test_describe_scene_writes_what_the_model_reads():
+    """An orbit: unbounded, the focus region (tan = max(50, 50) / 100 = 0.5) and its near plane; other camera
+    models keep the parser's box."""
+    target = torch.tensor([0.0, 0.0, 0.0])
+    angles = torch.linspace(0, 2 * math.pi, 9)[:-1]
+    origins = torch.stack([0.8 * angles.cos(), 0.8 * angles.sin(), torch.full((8,), 0.3)], dim=-1)
+    c2w = look_at(origins, target)
+    box = torch.tensor([[-1.0] * 3, [1.0] * 3])
+    meta = describe_scene(pinhole_cameras(c2w), box)
+    region = focus_region(c2w, torch.full((8,), 0.5))
+    torch.testing.assert_close(meta[SCENE_REGION_KEY], region)
+    assert meta[SCENE_NEAR_KEY] == focus_near_plane(c2w, region) > 0 and not meta[SCENE_BOUNDED_KEY]
+    fisheye = describe_scene(pinhole_cameras(c2w, CameraType.FISHEYE), box)
+    torch.testing.assert_close(fisheye[SCENE_REGION_KEY], box)
+    assert fisheye[SCENE_NEAR_KEY] == 0.0
+
+
 def test_orbit_focus_is_the_target():
     g = torch.Generator().manual_seed(0)
     target = torch.tensor([0.3, -0.2, 0.1])
@@ -27,7 +61,7 @@ def test_orbit_focus_is_the_target():
     f, facing = focus_point(c2w[:, :3, 3], -c2w[:, :3, 2])
     torch.testing.assert_close(f, target, atol=1e-5, rtol=0)
     assert float(facing) == 1.0
-    region = focus_region(c2w, torch.full((30,), 0.5), torch.tensor([[-1.0] * 3, [1.0] * 3]))
+    region = focus_region(c2w, torch.full((30,), 0.5))
     half = (origins - target).norm(dim=-1).median() * 0.5
     torch.testing.assert_close(region, torch.stack([target - half, target + half]), atol=1e-5, rtol=0)
 
@@ -38,7 +72,7 @@ def test_forward_facing_focus_is_in_front_of_the_box():
     origins = torch.cat([torch.rand(20, 2, generator=g) * 2 - 1, torch.zeros(20, 1)], dim=-1)[:, [0, 2, 1]]
     target = torch.tensor([0.0, 5.0, 0.0])
     c2w = look_at(origins, target)
-    region = focus_region(c2w, torch.full((20,), 0.6), torch.tensor([[-1.0] * 3, [1.0] * 3]))
+    region = focus_region(c2w, torch.full((20,), 0.6))
     centre = region.mean(dim=0)
     torch.testing.assert_close(centre, target, atol=1e-4, rtol=0)
     assert 2.9 < float(region[1, 0] - centre[0]) < 3.2  # ~5.05 units away x tan 0.6
@@ -50,7 +84,10 @@ def test_inward_room_falls_back_to_the_box():
     origins = 0.1 * torch.stack([angles.cos(), angles.sin(), torch.zeros(12)], dim=-1)
     c2w = look_at(origins, origins * 10)
     box = torch.tensor([[-1.0] * 3, [1.0] * 3])
-    torch.testing.assert_close(focus_region(c2w, torch.full((12,), 0.6), box), box)
+    assert focus_region(c2w, torch.full((12,), 0.6)) is None
+    meta = describe_scene(pinhole_cameras(c2w), box)
+    torch.testing.assert_close(meta[SCENE_REGION_KEY], box)
+    assert meta[SCENE_NEAR_KEY] == 0.0 and not meta[SCENE_BOUNDED_KEY]
 
 
 def test_cameras_outside_box():
@@ -63,11 +100,10 @@ def test_near_plane_is_the_distance_to_the_region():
     """The smallest camera-to-cube distance, on and off the axes; 0 for a camera inside the cube."""
     region = torch.tensor([[-1.0, 4.0, -1.0], [1.0, 6.0, 1.0]])
     pose = lambda origins: look_at(torch.tensor(origins), torch.tensor([0.0, 5.0, 0.0]))  # noqa: E731
-    assert abs(focus_near_plane(pose([[0.0, 0.0, 0.0]]), region, fallback=False) - 4.0) < 1e-5
+    assert abs(focus_near_plane(pose([[0.0, 0.0, 0.0]]), region) - 4.0) < 1e-5
     diagonal = pose([[3.0, 2.0, 3.0], [4.0, 0.0, 0.0]])  # off the axes: (2, 2, 2) from the corner, and (3, 4, 0)
-    assert abs(focus_near_plane(diagonal, region, fallback=False) - 12**0.5) < 1e-5
-    assert focus_near_plane(pose([[0.5, 4.5, 0.0], [0.0, 0.0, 0.0]]), region, fallback=False) == 0.0
-    assert focus_near_plane(pose([[0.0, 0.0, 0.0]]), region, fallback=True) == 0.0
+    assert abs(focus_near_plane(diagonal, region) - 12**0.5) < 1e-5
+    assert focus_near_plane(pose([[0.5, 4.5, 0.0], [0.0, 0.0, 0.0]]), region) == 0.0
 
 
 def test_nearly_parallel_axes_fall_back_to_the_box():
@@ -75,5 +111,4 @@ def test_nearly_parallel_axes_fall_back_to_the_box():
     g = torch.Generator().manual_seed(0)
     origins = torch.cat([torch.rand(20, 1, generator=g) * 2 - 1, torch.zeros(20, 1), torch.rand(20, 1, generator=g)], -1)
     targets = origins + torch.tensor([0.0, 10.0, 0.0]) + 0.05 * torch.randn(20, 3, generator=g)  # ~0.3 deg of noise
-    box = torch.tensor([[-1.0] * 3, [1.0] * 3])
-    torch.testing.assert_close(focus_region(look_at(origins, targets), torch.full((20,), 0.6), box), box)
+    assert focus_region(look_at(origins, targets), torch.full((20,), 0.6)) is None
