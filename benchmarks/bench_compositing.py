@@ -2,7 +2,7 @@
 
 Forward plus backward (from the weights, with a random cotangent) of:
 
-1. ours: :func:`poro_nerfstudio.rendering.weights_from_logits` / ``_packed`` from logits (``delta = delta0``: the
+1. ours: :func:`poro_nerfstudio.transmittance.weights_from_logits` / ``_packed`` from logits (``delta = delta0``: the
    ``sigmoid`` path), and with explicit ``deltas`` (the step-aware ``expm1`` path);
 2. the literal proposal eq. 4: ``w = rho * cumprod(1 - rho)`` from ``rho``;
 3. nerfstudio ``RaySamples.get_weights(sigma)`` (exp / cumsum form), the baseline of every ratio;
@@ -45,7 +45,7 @@ sys.path.insert(0, str(ROOT))
 import nerfacc  # noqa: E402
 from nerfstudio.cameras.rays import Frustums, RaySamples  # noqa: E402
 
-from poro_nerfstudio import rendering  # noqa: E402
+from poro_nerfstudio import compositing, scan, transmittance  # noqa: E402
 
 NUM_RAYS = 4096
 """Rays per batch: nerfacto's default train_num_rays_per_batch."""
@@ -105,8 +105,8 @@ def batched_methods(logits32: torch.Tensor):
     sigma = (F.softplus(logits32) / DELTA0).detach()
     rho = torch.sigmoid(logits32).detach()
     return [
-        ("(1) ours, delta = delta0", logits32, lambda a: rendering.weights_from_logits(a)[0]),
-        ("(1) ours, with deltas", logits32, lambda a: rendering.weights_from_logits(a, deltas, DELTA0)[0]),
+        ("(1) ours, delta = delta0", logits32, lambda a: transmittance.weights_from_logits(a)[0]),
+        ("(1) ours, with deltas", logits32, lambda a: transmittance.weights_from_logits(a, deltas, DELTA0)[0]),
         ("(2) literal cumprod(1 - rho)", rho, literal_cumprod),
         ("(3) nerfstudio get_weights", sigma, lambda s: samples.get_weights(s[..., None])[..., 0]),
         ("(4) nerfacc weight_from_alpha", rho, lambda r: nerfacc.render_weight_from_alpha(r)[0]),
@@ -164,7 +164,7 @@ def composite(weights: torch.Tensor, colours: torch.Tensor) -> torch.Tensor:
 
 def batched_rows(kind: str, shape, repeats: int, warmup: int, generator):
     logits = make_logits(kind, shape, generator)
-    truth, _ = rendering.weights_from_logits(logits)
+    truth, _ = transmittance.weights_from_logits(logits)
     colours = torch.rand(*shape, 3, generator=generator, dtype=torch.float64)
     truth_c = composite(truth, colours)
     methods = batched_methods(logits.float())
@@ -187,8 +187,8 @@ def packed_rows(kind: str, total: int, repeats: int, warmup: int, generator):
     n, longest = ray_indices.numel(), int(lengths.max())
     logits = make_logits(kind, (n,), generator)
     colours = torch.rand(n, 3, generator=generator, dtype=torch.float64)
-    truth, _ = rendering.weights_from_logits_packed(logits, ray_indices, NUM_RAYS)
-    truth_c = rendering.composite_rgb(truth, colours, "white", ray_indices, NUM_RAYS, training=True)
+    truth, _ = transmittance.weights_from_logits_packed(logits, ray_indices, NUM_RAYS)
+    truth_c = compositing.composite_rgb(truth, colours, "white", ray_indices, NUM_RAYS, training=True)
     # The padded batch for baselines: padding is empty (logit -inf: rho = 0, sigma = 0).
     position = torch.arange(n) - torch.repeat_interleave(torch.cumsum(lengths, 0) - lengths, lengths)
     padded = torch.full((NUM_RAYS, longest), -math.inf, dtype=torch.float64)
@@ -199,9 +199,9 @@ def packed_rows(kind: str, total: int, repeats: int, warmup: int, generator):
     deltas = torch.full_like(logits32, DELTA0)  # made outside the timer, as the baselines' inputs are
     methods = [
         ("(1) ours packed, delta = delta0", logits32,
-         lambda a: rendering.weights_from_logits_packed(a, ray_indices, NUM_RAYS)[0]),
+         lambda a: transmittance.weights_from_logits_packed(a, ray_indices, NUM_RAYS)[0]),
         ("(1) ours packed, with deltas", logits32,
-         lambda a: rendering.weights_from_logits_packed(a, ray_indices, NUM_RAYS, deltas, DELTA0)[0]),
+         lambda a: transmittance.weights_from_logits_packed(a, ray_indices, NUM_RAYS, deltas, DELTA0)[0]),
     ]
     padded_methods = [(name + " [padded]", leaf, fn) for name, leaf, fn in batched_methods(padded.float())[2:]]
     cotangent = torch.randn(n, generator=generator)
@@ -216,7 +216,7 @@ def packed_rows(kind: str, total: int, repeats: int, warmup: int, generator):
             weights = fn(leaf).double()
         if weights.dim() == 2:
             weights = weights[ray_indices, position]
-        c = rendering.composite_rgb(weights, colours, "white", ray_indices, NUM_RAYS, training=True)
+        c = compositing.composite_rgb(weights, colours, "white", ray_indices, NUM_RAYS, training=True)
         rows.append(
             dict(method=name, ms=timings[name], err_w=(weights - truth).abs().max().item(),
                  err_c=(c - truth_c).abs().max().item(), rel_w=rel_err(weights, truth))
@@ -235,11 +235,11 @@ def scan_rows(totals, repeats: int, warmup: int, generator):
         ray_indices = torch.repeat_interleave(torch.arange(NUM_RAYS), lengths)
         n = ray_indices.numel()
         values = torch.rand(n, generator=generator) * 2  # tau ~ U(0, 2): sums ~ 1 per sample
-        truth = rendering.exclusive_cumsum_packed(values.double(), ray_indices, NUM_RAYS)
+        truth = scan.exclusive_cumsum_packed(values.double(), ray_indices, NUM_RAYS)
         scale = truth.abs() + 1.0
         cotangent = torch.randn(n, generator=generator)
         methods = [
-            (m, values, (lambda m: lambda v: rendering.exclusive_cumsum_packed(v, ray_indices, NUM_RAYS, method=m))(m))
+            (m, values, (lambda m: lambda v: scan.exclusive_cumsum_packed(v, ray_indices, NUM_RAYS, method=m))(m))
             for m in ("segmented", "float64", "float32_global")
         ]
         timed = repeats > 0 and total <= 1_000_000
@@ -261,7 +261,8 @@ def git_commit() -> str:
     except subprocess.CalledProcessError:
         return "uncommitted (no commit yet)"
     dirty = subprocess.run(
-        ["git", "status", "--porcelain", "poro_nerfstudio/rendering.py", "benchmarks/bench_compositing.py"],
+        ["git", "status", "--porcelain", "poro_nerfstudio/scan.py", "poro_nerfstudio/transmittance.py",
+         "poro_nerfstudio/compositing.py", "benchmarks/bench_compositing.py"],
         cwd=ROOT, capture_output=True, text=True,
     ).stdout.strip()
     return sha.stdout.strip() + (" + uncommitted changes" if dirty else "")
@@ -337,7 +338,7 @@ def main() -> None:
         "(their time includes the padding; errors are taken on the real samples).",
         "- errors: max |w - w64| and max |C - C64|, C = sum w c + (1 - acc) white, random colours; max |w - w64| / w64 "
         f"over w64 > {REL_FLOOR:g}. float64 truth = ours in float64 (equal to nerfstudio's float64 get_weights to 1e-14, "
-        "see tests/test_rendering.py). Absolute errors near 1e-7 are 1-2 float32 ulps of values near 1 for every method; "
+        "see tests/test_transmittance.py). Absolute errors near 1e-7 are 1-2 float32 ulps of values near 1 for every method; "
         "on the extreme input the absolute errors of all methods are the float32 representation floor (e.g. the true "
         "T = 1 - 6.6e-13 before an opaque sample rounds to 1), so only the relative column separates them there.",
         "",

@@ -1,9 +1,10 @@
-"""Benchmark: poro_nerfstudio.occupancy.march_rays on CPU, coarse-block pass vs flat candidates vs a torch DDA.
+"""Benchmark: poro_nerfstudio.marching.march_rays on CPU, coarse-block pass vs flat candidates vs a torch DDA.
 
 Run (from the repo root):  python benchmarks/bench_occupancy.py 4 8 16
 Scene: box [-1.5, 1.5]^3, grid 128^3 x 1 level, delta0 = diagonal / 512, 4096 rays from cameras on a sphere of
 radius 4 looking at the centre (40 deg field of view), jittered. Medians of REPEATS runs after one warm-up.
 """
+import copy
 import datetime
 import math
 import platform
@@ -14,7 +15,10 @@ import time
 
 import torch
 
+import poro_nerfstudio.marching as marching
 import poro_nerfstudio.occupancy as occ
+from poro_nerfstudio.geometry import ray_aabb_intersect
+from poro_nerfstudio.marching import auto_block_steps, march_rays
 
 REPEATS = 9
 NUM_RAYS = 4096
@@ -73,7 +77,7 @@ def dda_march(rays_o, rays_d, t_min, t_max, delta0, grid, offsets):
     a = grid.aabbs[0].to(rays_o.dtype)
     lo, size = a[:3], a[3:] - a[:3]
     cs = size / res
-    t_enter, t_exit, hit = occ.ray_aabb_intersect(rays_o, rays_d, a, near_plane=-math.inf)
+    t_enter, t_exit, hit = ray_aabb_intersect(rays_o, rays_d, a, near_plane=-math.inf)
     t_lo = torch.maximum(t_min, t_enter)
     t_hi = torch.minimum(t_max, t_exit)
     active = hit & (t_hi > t_lo)
@@ -129,9 +133,15 @@ def time_interleaved(fns, repeats):
     return [(statistics.median(ts) * 1e3, min(ts) * 1e3) for ts in times], outs
 
 
+def set_coarse_factor(f):
+    """COARSE_FACTOR is read by the grid's coarse table (occupancy) and by auto_block_steps (marching): set both."""
+    occ.COARSE_FACTOR = f
+    marching.COARSE_FACTOR = f
+
+
 def with_factor(f, fn):
     def run():
-        occ.COARSE_FACTOR = f
+        set_coarse_factor(f)
         return fn()
     return run
 
@@ -142,9 +152,9 @@ def main():
     rays_o, rays_d = make_rays(NUM_RAYS, gen)
     aabb = torch.tensor([-1.5, -1.5, -1.5, 1.5, 1.5, 1.5])
     delta0 = math.sqrt(3) * 3 / 512
-    t_min, t_max, hit = occ.ray_aabb_intersect(rays_o, rays_d, aabb)
+    t_min, t_max, hit = ray_aabb_intersect(rays_o, rays_d, aabb)
     offsets = torch.rand(NUM_RAYS, generator=gen)
-    steps = occ.march_rays(rays_o, rays_d, t_min, t_max, delta0, None, offsets)[0].numel()
+    steps = march_rays(rays_o, rays_d, t_min, t_max, delta0, None, offsets)[0].numel()
     grids = make_grids()
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip() or "none (no commits)"
     print(f"# march_rays benchmark\n\ncommit {commit}; {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads; "
@@ -158,13 +168,15 @@ def main():
     print(header)
     print("|" + "---|" * (header.count("|") - 1))
     for name, g in grids.items():
-        fns = [lambda: occ.march_rays(rays_o, rays_d, t_min, t_max, delta0, None, offsets),
-               with_factor(8, lambda: occ.march_rays(rays_o, rays_d, t_min, t_max, delta0, g, offsets, coarse=False))]
+        fns = [lambda: march_rays(rays_o, rays_d, t_min, t_max, delta0, None, offsets),
+               with_factor(8, lambda: march_rays(rays_o, rays_d, t_min, t_max, delta0, g, offsets, coarse=False))]
         for f in factors:
-            fns.append(with_factor(f, lambda: occ.march_rays(rays_o, rays_d, t_min, t_max, delta0, g, offsets)))
+            # Each factor marches its own copy of the grid: the coarse-table cache keys on binaries, not on the factor.
+            g_f = copy.deepcopy(g)
+            fns.append(with_factor(f, lambda g_f=g_f: march_rays(rays_o, rays_d, t_min, t_max, delta0, g_f, offsets)))
         fns.append(lambda: dda_march(rays_o, rays_d, t_min, t_max, delta0, g, offsets))
         res, outs = time_interleaved(fns, REPEATS)
-        occ.COARSE_FACTOR = 8
+        set_coarse_factor(8)
         ref = outs[1]
         for out in outs[2:-1]:
             assert torch.equal(out[0], ref[0]) and torch.equal(out[2], ref[2])
@@ -190,16 +202,16 @@ def unbounded_table():
         axis = (torch.arange(RES) + 0.5) / RES * (a[3] - a[0]) + a[0]
         r2 = axis[:, None, None] ** 2 + axis[None, :, None] ** 2 + axis ** 2
         g.binaries[lvl] = (r2 < 0.5**2) | ((r2.sqrt() - 5.0).abs() < 0.3)
-    t_min, t_max, _ = occ.ray_aabb_intersect(o, d, g.aabbs[-1])
+    t_min, t_max, _ = ray_aabb_intersect(o, d, g.aabbs[-1])
     offsets = torch.rand(NUM_RAYS, generator=gen)
-    fns = [lambda: occ.march_rays(o, d, t_min, t_max, delta0, None, offsets, cone_angle=cone),
-           lambda: occ.march_rays(o, d, t_min, t_max, delta0, g, offsets, cone_angle=cone, coarse=False),
-           lambda: occ.march_rays(o, d, t_min, t_max, delta0, g, offsets, cone_angle=cone)]
+    fns = [lambda: march_rays(o, d, t_min, t_max, delta0, None, offsets, cone_angle=cone),
+           lambda: march_rays(o, d, t_min, t_max, delta0, g, offsets, cone_angle=cone, coarse=False),
+           lambda: march_rays(o, d, t_min, t_max, delta0, g, offsets, cone_angle=cone)]
     res, outs = time_interleaved(fns, REPEATS)
     assert torch.equal(outs[1][0], outs[2][0])
     print(f"\n## Unbounded: 4 levels x {RES}^3, box [-1,1]^3, cone 1/256, delta0 {delta0:.5f}, rays from r=1.5 "
           f"to the outer box ({outs[0][0].numel() / NUM_RAYS:.0f} lattice steps/ray); occupied: ball r=0.5 + shell "
-          f"r=5 +- 0.3 ({g.occupancy_fraction():.1%}); block {occ.auto_block_steps(g, delta0, cone)} steps\n")
+          f"r=5 +- 0.3 ({g.occupancy_fraction():.1%}); block {auto_block_steps(g, delta0, cone)} steps\n")
     print("| samples | no grid | flat | blocks F=8 |\n|---|---|---|---|")
     print(f"| {outs[2][0].numel()} | " + " | ".join(f"{m:.1f} ({lo:.1f})" for m, lo in res) + " |")
 

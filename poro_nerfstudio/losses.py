@@ -37,9 +37,9 @@ Where it breaks:
   float16 range (64 samples at ``a = 1e4`` give 6.4e5 > 65504).
 - ``temp`` far below the spread of the event costs makes the loss the hard minimum, whose gradient reaches one
   event only; the gradient stays finite for any ``temp > 0``.
-- Packed ``ray_indices`` must be sorted and lie in ``[0, num_rays)``: ``rendering.exclusive_cumsum_packed``
+- Packed ``ray_indices`` must be sorted and lie in ``[0, num_rays)``: ``scan.exclusive_cumsum_packed``
   checks both (one device sync) and raises ``ValueError``.
-- ``tau`` comes from ``rendering.tau_from_logits`` (torch's ``softplus``, linear above ``a = 20``): in float64
+- ``tau`` comes from ``transmittance.tau_from_logits`` (torch's ``softplus``, linear above ``a = 20``): in float64
   it is off by ``e^-a <= 2e-9`` for ``20 < a < 37``, a relative error below 1e-10 of the costs it enters.
 """
 
@@ -53,7 +53,8 @@ import torch.nn.functional as F
 from jaxtyping import Float, Int
 from torch import Tensor
 
-from poro_nerfstudio.rendering import exclusive_cumsum_packed, tau_from_logits
+from poro_nerfstudio.scan import exclusive_cumsum_packed
+from poro_nerfstudio.transmittance import tau_from_logits
 
 DEFAULT_EPS = 1e-3
 """Clamp for ``logit(C_gt)`` and ``logit(bg)``. ``logit(1 - 1e-3) = 6.9068``: finite for the exactly-white Blender

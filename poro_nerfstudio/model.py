@@ -32,11 +32,14 @@ from nerfstudio.field_components.spatial_distortions import SceneContraction
 from nerfstudio.models.base_model import Model, ModelConfig
 from nerfstudio.utils import colormaps
 
-from poro_nerfstudio import host_memory, losses, regularizers, rendering
+from poro_nerfstudio import compositing, host_memory, losses, regularizers
 from poro_nerfstudio.scene import SCENE_BOUNDED_KEY, SCENE_NEAR_KEY, SCENE_REGION_KEY
 from poro_nerfstudio.field import PoroField, initial_logit
-from poro_nerfstudio.occupancy import OccupancyGrid, march_rays, ray_aabb_intersect
+from poro_nerfstudio.geometry import ray_aabb_intersect
+from poro_nerfstudio.marching import march_rays
+from poro_nerfstudio.occupancy import OccupancyGrid
 from poro_nerfstudio.sample_selection import select_samples, thin_samples
+from poro_nerfstudio.transmittance import weights_from_logits_packed
 
 BACKGROUNDS = ("auto", "white", "black", "random", "last_sample")
 DEFAULT_NEAR_PLANE = 0.05  # world units: the floor of the near plane, nerfacto's value
@@ -363,7 +366,7 @@ class PoroNerfactoModel(Model):
             return torch.rand(num_rays, 3, device=device)
         if bg in ("last_sample", "random"):
             bg = "black"  # last_sample: replaced by the samples' colours in get_outputs; black for rays with none
-        return rendering.get_background_color(bg, (num_rays, 3), device).expand(num_rays, 3)
+        return compositing.get_background_color(bg, (num_rays, 3), device).expand(num_rays, 3)
 
     @staticmethod
     def _select(keep: Optional[Tensor], *tensors: Tensor) -> Tuple[Tensor, ...]:
@@ -409,7 +412,7 @@ class PoroNerfactoModel(Model):
             keep, ray_indices, deltas, t_mids, positions, t_starts, t_ends
         )
         logits, geo_features = self.field.logits_and_features(positions)
-        weights, transmittance = rendering.weights_from_logits_packed(
+        weights, transmittance = weights_from_logits_packed(
             logits, ray_indices, num_rays, deltas=deltas, delta0=self.delta0
         )
         colour_logits = self.field.colour_logits(
@@ -417,14 +420,14 @@ class PoroNerfactoModel(Model):
         )
         background = self.background(num_rays, device)
         if self.background_color == "last_sample":  # nerfacto's: the last surviving sample's colour, with gradient
-            background = rendering.last_sample_per_ray(torch.sigmoid(colour_logits), ray_indices, num_rays, background)
-        rgb = rendering.composite_rgb(
+            background = compositing.last_sample_per_ray(torch.sigmoid(colour_logits), ray_indices, num_rays, background)
+        rgb = compositing.composite_rgb(
             weights, torch.sigmoid(colour_logits), background, ray_indices=ray_indices, num_rays=num_rays,
             training=self.training,
         )  # in eval composite_rgb already clamps to [0, 1], as nerfstudio's renderer does
-        accumulation = rendering.accumulate_along_rays(weights, None, ray_indices=ray_indices, num_rays=num_rays)
-        depth = rendering.expected_depth(weights, t_mids, ray_indices=ray_indices, num_rays=num_rays)
-        per_ray = lambda values: rendering.accumulate_along_rays(  # noqa: E731
+        accumulation = compositing.accumulate_along_rays(weights, None, ray_indices=ray_indices, num_rays=num_rays)
+        depth = compositing.expected_depth(weights, t_mids, ray_indices=ray_indices, num_rays=num_rays)
+        per_ray = lambda values: compositing.accumulate_along_rays(  # noqa: E731
             values, None, ray_indices=ray_indices, num_rays=num_rays
         )
         with torch.no_grad():
@@ -459,7 +462,7 @@ class PoroNerfactoModel(Model):
         return outputs
 
     def get_metrics_dict(self, outputs, batch) -> Dict[str, Tensor]:
-        gt_rgb = rendering.blend_background(batch["image"].to(self.device), outputs["samples"]["background"])
+        gt_rgb = compositing.blend_background(batch["image"].to(self.device), outputs["samples"]["background"])
         metrics = {
             "psnr": self.psnr(outputs["rgb"].detach(), gt_rgb),
             "samples_per_ray_marched": outputs["marched_samples_per_ray"].mean(),
@@ -474,7 +477,7 @@ class PoroNerfactoModel(Model):
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, Tensor]:
         image = batch["image"].to(self.device)
         samples = outputs["samples"]
-        pred_rgb, gt_rgb = rendering.blend_background_for_loss_computation(
+        pred_rgb, gt_rgb = compositing.blend_background_for_loss_computation(
             outputs["rgb"], outputs["accumulation"], image, samples["background"], training=self.training
         )
         if self.config.loss == "mse":
@@ -509,7 +512,7 @@ class PoroNerfactoModel(Model):
         self, outputs: Dict[str, Tensor], batch: Dict[str, Tensor]
     ) -> Tuple[Dict[str, float], Dict[str, Tensor]]:
         background = self.background(1, self.device)[0]
-        gt_rgb = rendering.blend_background(batch["image"].to(self.device), background)
+        gt_rgb = compositing.blend_background(batch["image"].to(self.device), background)
         predicted_rgb = outputs["rgb"]
         acc = colormaps.apply_colormap(outputs["accumulation"])
         depth = colormaps.apply_depth_colormap(outputs["depth"], accumulation=outputs["accumulation"])

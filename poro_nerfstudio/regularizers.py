@@ -26,7 +26,8 @@ import torch
 from jaxtyping import Float, Int
 from torch import Tensor
 
-from poro_nerfstudio.rendering import accumulate_along_rays, exclusive_cumsum_packed
+from poro_nerfstudio.compositing import accumulate_along_rays
+from poro_nerfstudio.scan import exclusive_cumsum_packed
 
 
 def piecewise_spacing(t: Tensor, near: float, far: float) -> Tensor:

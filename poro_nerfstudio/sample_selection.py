@@ -37,7 +37,7 @@ import torch
 from jaxtyping import Bool, Float, Int
 from torch import Tensor
 
-from poro_nerfstudio.rendering import tau_from_logits, weights_from_logits_packed
+from poro_nerfstudio.transmittance import tau_from_logits, weights_from_logits_packed
 
 LogitsFn = Callable[[Float[Tensor, "n 3"]], Float[Tensor, "n"]]
 Thinned = tuple[Int[Tensor, "m"], Float[Tensor, "m"], Float[Tensor, "m"], Float[Tensor, "m"]]

@@ -1,4 +1,5 @@
-"""Tests for poro_nerfstudio.encoding: the fast hash grid against its slow reference, nerfstudio, and properties."""
+"""Tests for poro_nerfstudio.encoding and poro_nerfstudio.hash_layout: the fast hash grid against its slow reference,
+nerfstudio, and properties."""
 
 from __future__ import annotations
 
@@ -10,14 +11,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from poro_nerfstudio.encoding import (
-    PRIMES,
     HashGridEncoding,
-    HashGridLayout,
     _corners,
     _index_dtype,
     _layout_tensors,
     _make_plan,
     hash_encoding,
+)
+from poro_nerfstudio.hash_layout import (
+    PRIMES,
+    HashGridLayout,
     hash_grid_layout,
     level_resolutions,
     reference_grid_index,

@@ -14,7 +14,20 @@ import sys
 
 import pytest
 
-LIGHT_MODULES = ("poro_nerfstudio", "rendering", "encoding", "spherical_harmonics", "field", "occupancy", "losses")
+LIGHT_MODULES = (
+    "poro_nerfstudio",
+    "scan",
+    "transmittance",
+    "compositing",
+    "hash_layout",
+    "encoding",
+    "spherical_harmonics",
+    "field",
+    "geometry",
+    "occupancy",
+    "marching",
+    "losses",
+)
 
 
 @pytest.mark.parametrize("module", LIGHT_MODULES)

@@ -32,7 +32,7 @@ from poro_nerfstudio.losses import (
     neg_log_rho_from_logits,
     reference_mle_loss,
 )
-from poro_nerfstudio.rendering import tau_from_logits, weights_from_logits
+from poro_nerfstudio.transmittance import tau_from_logits, weights_from_logits
 
 F64 = dict(rtol=1e-9, atol=1e-9)
 F32 = dict(rtol=1e-5, atol=1e-5)

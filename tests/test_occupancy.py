@@ -1,4 +1,5 @@
-"""Tests for poro_nerfstudio.occupancy: the occupancy grid, its update schedule, and the ray marcher.
+"""Tests for poro_nerfstudio.occupancy, poro_nerfstudio.marching and poro_nerfstudio.geometry: the occupancy grid, its
+update schedule, the ray marcher and the ray-box test (one file: the marcher's tests need the grid's and vice versa).
 
 Tiers: (1) worked examples, (2) the fast paths against their slow twins (``reference_march_rays``,
 ``reference_occupied``) in float64, (3) properties (hypothesis), (4) checkpoint wiring. CPU only; the whole file runs
@@ -15,14 +16,10 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from poro_nerfstudio import occupancy as occ
-from poro_nerfstudio.occupancy import (
-    OccupancyGrid,
-    march_rays,
-    ray_aabb_intersect,
-    reference_march_rays,
-    reference_occupied,
-)
+from poro_nerfstudio import marching
+from poro_nerfstudio.geometry import ray_aabb_intersect
+from poro_nerfstudio.marching import march_rays, reference_march_rays
+from poro_nerfstudio.occupancy import OccupancyGrid, reference_occupied
 
 F64 = torch.float64
 BOX = torch.tensor([-1.0, -1.0, -1.0, 1.0, 1.0, 1.0])
@@ -249,9 +246,9 @@ def test_coarse_pass_changes_nothing_on_adversarial_rays(levels, res, monkeypatc
     near-zero direction components get the same samples with and without it, and as the reference."""
     grid = random_sparse_grid(res, levels, seed=7)
     verdicts = []
-    real = OccupancyGrid._segments_xyz
-    monkeypatch.setattr(OccupancyGrid, "_segments_xyz", lambda self, a, b: verdicts.append(real(self, a, b)) or
-                        verdicts[-1])
+    real = OccupancyGrid.segments_may_be_occupied_xyz
+    monkeypatch.setattr(OccupancyGrid, "segments_may_be_occupied_xyz",
+                        lambda self, a, b: verdicts.append(real(self, a, b)) or verdicts[-1])
     rays_o, rays_d = adversarial_rays(grid)
     t_min, t_max = bounds(grid, rays_o, rays_d)
     delta0 = 0.013
@@ -351,13 +348,13 @@ def test_single_long_ray_is_split_into_chunks(monkeypatch):
     rays_o, rays_d = torch.zeros(1, 3, dtype=F64), torch.tensor([[0.0, 0.0, 1.0]], dtype=F64)
     t_min, t_max = torch.tensor([0.0], dtype=F64), torch.tensor([200.0], dtype=F64)
     widths = []
-    real_emit = occ._emit_blocks
+    real_emit = marching._emit_blocks
 
     def spy(rays, grid, ray, k_start, count, block, out):
         widths.append(ray.shape[0] * block)
         return real_emit(rays, grid, ray, k_start, count, block, out)
 
-    monkeypatch.setattr(occ, "_emit_blocks", spy)
+    monkeypatch.setattr(marching, "_emit_blocks", spy)
     t_s, t_e, ray = march_rays(rays_o, rays_d, t_min, t_max, 0.01, max_samples_per_chunk=64)
     assert max(widths) <= 64 and len(widths) >= 20000 // 64
     assert t_s.shape[0] == 20000  # midpoints 0.005 ... 199.995 < 200 (t_k = k * 0.01 exactly rounds below)
@@ -406,7 +403,7 @@ def test_coarse_segment_test_is_conservative(seed, levels, res, length):
     o[:8, 1] = 0.0  # on a coarse boundary plane
     t_a = torch.rand(n, generator=gen, dtype=F64)
     t_b = t_a + length * torch.rand(n, generator=gen, dtype=F64)
-    may = grid.segments_may_be_occupied(o + t_a[:, None] * d, o + t_b[:, None] * d)
+    may = grid.segments_may_be_occupied_xyz((o + t_a[:, None] * d).unbind(-1), (o + t_b[:, None] * d).unbind(-1))
     frac = torch.linspace(0, 1, 257, dtype=F64)
     t = t_a[:, None] + (t_b - t_a)[:, None] * frac  # [n, 257], within [t_a, t_b] up to rounding
     t = torch.minimum(torch.maximum(t, t_a[:, None]), t_b[:, None])
@@ -424,9 +421,10 @@ def test_coarse_segment_test_drops_segments_far_from_occupied_cells():
     end = torch.tensor([[b, 0.26, 0.26] for _, b in xs])
     # x in coarse 5 (through the cell); in coarse 4, whose 2x2x2 window {4, 5} holds it (kept, conservatively);
     # in coarse 6 (window {6, 7}) and 7: dropped; spanning the box, wider than a coarse cell: kept without a lookup
-    assert grid.segments_may_be_occupied(start, end).tolist() == [True, True, False, False, True]
+    may = grid.segments_may_be_occupied_xyz(start.unbind(-1), end.unbind(-1))
+    assert may.tolist() == [True, True, False, False, True]
     far = torch.tensor([[-0.9, -0.9, -0.9]]), torch.tensor([[-0.8, -0.8, -0.8]])
-    assert not grid.segments_may_be_occupied(*far).item()
+    assert not grid.segments_may_be_occupied_xyz(*(p.unbind(-1) for p in far)).item()
 
 
 def test_empty_inputs_and_empty_intervals_have_right_shapes():

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from poro_nerfstudio.rendering import weights_from_logits_packed
+from poro_nerfstudio.transmittance import weights_from_logits_packed
 from poro_nerfstudio.sample_selection import (
     reference_select_samples,
     reference_thin_samples,

@@ -1,18 +1,6 @@
-"""Tests for poro_nerfstudio.rendering, in the tiers of STYLE.md (1 worked examples, 2 references in float64,
-3 properties). Wiring (tier 4) lives in test_end_to_end.py.
-
-Tolerances used more than once, each with its reason:
-
-- ``EXACT64``: two float64 evaluations of the same log-space sums in a different order or with ``-expm1`` vs
-  ``1 - exp``: a few ulps (1.1e-16) per term, times ``S <= ~100`` in ``exp(-S)`` -> ~1e-14 relative; rtol 1e-12
-  keeps two orders of headroom, atol 1e-15 covers weights that are ~0.
-- ``LITERAL64``: float64 log space vs the literal float64 ``cumprod(1 - rho)``. ``1 - rho`` loses ``1.1e-16 /
-  (1 - rho)`` relative; the strategies below keep logits <= 8 there (``1 - rho >= 3.4e-4``), so each factor is good
-  to 3.3e-13 and a 64-sample product to 2.1e-11: rtol 1e-10. Weights that the cumprod drives to ~0 agree to
-  atol 1e-12.
-- ``F32``: float32 result vs float64 truth. float32 rounds to 6e-8 relative; ``T = exp(-S)`` turns an absolute
-  error ``6e-8 * S`` of ``S`` into that relative error of ``T``, and ``S`` matters only up to ~17 (``T > 4e-8``):
-  atol 2e-6 on values in [0, 1].
+"""Tests for poro_nerfstudio.transmittance (tau, log-space weights and transmittance, batched and packed), in the
+tiers of STYLE.md (1 worked examples, 2 references in float64, 3 properties). Wiring (tier 4) lives in
+test_end_to_end.py; tolerances shared with test_scan.py and test_compositing.py are in ray_batches.py.
 """
 
 from __future__ import annotations
@@ -28,22 +16,14 @@ import torch.nn.functional as F
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
-from nerfstudio.cameras.rays import Frustums, RaySamples
-from nerfstudio.model_components import renderers as ns_renderers
+from nerfstudio.cameras.rays import RaySamples
+from ray_batches import EXACT64, F32, F64, LITERAL64, random_packed, ray_samples
 
-from poro_nerfstudio import rendering
-from poro_nerfstudio.rendering import (
+from poro_nerfstudio import transmittance
+from poro_nerfstudio.compositing import accumulate_along_rays, composite_rgb, expected_depth
+from poro_nerfstudio.scan import exclusive_cumsum_packed
+from poro_nerfstudio.transmittance import (
     _log_cutoff,
-    accumulate_along_rays,
-    blend_background,
-    blend_background_for_loss_computation,
-    composite_rgb,
-    exclusive_cumsum_packed,
-    expected_depth,
-    get_background_color,
-    last_sample_per_ray,
-    median_depth,
-    reference_exclusive_cumsum_packed,
     reference_weights_from_logits,
     reference_weights_from_logits_packed,
     tau_from_logits,
@@ -51,11 +31,7 @@ from poro_nerfstudio.rendering import (
     weights_from_logits_packed,
 )
 
-EXACT64 = dict(rtol=1e-12, atol=1e-15)
-LITERAL64 = dict(rtol=1e-10, atol=1e-12)
-F32 = dict(rtol=0.0, atol=2e-6)
 HYP = settings(max_examples=40, deadline=None, derandomize=True)  # derandomized: CI sees the same examples
-F64 = torch.float64
 
 # ----------------------------------------------------------------------------------------------------------------
 # helpers
@@ -81,27 +57,6 @@ def packed_from_batched(logits, keep=None):
     if keep is None:
         return logits.reshape(-1), ray_indices
     return logits.reshape(-1)[keep.reshape(-1)], ray_indices[keep.reshape(-1)]
-
-
-def random_packed(counts, seed, dtype=F64, scale=3.0):
-    g = torch.Generator().manual_seed(seed)
-    ray_indices = torch.repeat_interleave(torch.arange(len(counts)), torch.tensor(counts, dtype=torch.long))
-    logits = (torch.randn(ray_indices.numel(), generator=g, dtype=F64) * scale).to(dtype)
-    return logits, ray_indices
-
-
-def ray_samples(deltas):
-    """A nerfstudio RaySamples whose only meaningful field is ``deltas`` ([num_rays, num_samples])."""
-    shape = deltas.shape
-    ends = torch.cumsum(deltas, -1)[..., None]
-    frustums = Frustums(
-        origins=torch.zeros(*shape, 3, dtype=deltas.dtype),
-        directions=torch.ones(*shape, 3, dtype=deltas.dtype),
-        starts=ends - deltas[..., None],
-        ends=ends,
-        pixel_area=torch.ones(*shape, 1, dtype=deltas.dtype),
-    )
-    return RaySamples(frustums=frustums, deltas=deltas[..., None])
 
 
 LOGIT_CASES = {
@@ -147,21 +102,6 @@ def test_worked_example_packed():
     # values [1, 2, 3, 4, 5] on rays [0, 0, 1, 1, 1]: exclusive sums [0, 1, 0, 3, 7].
     scan = exclusive_cumsum_packed(torch.tensor([1.0, 2, 3, 4, 5]), torch.tensor([0, 0, 1, 1, 1]), 2)
     assert scan.tolist() == [0.0, 1.0, 0.0, 3.0, 7.0]
-
-
-def test_worked_example_composites():
-    weights, t_mids = torch.tensor([0.5, 0.25]), torch.tensor([1.0, 2.0])
-    rgb = torch.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-    # 0.5 * red + 0.25 * green + (1 - 0.75) * white = [0.75, 0.5, 0.25].
-    torch.testing.assert_close(composite_rgb(weights, rgb, "white"), torch.tensor([0.75, 0.5, 0.25]))
-    torch.testing.assert_close(composite_rgb(weights, rgb, "black"), torch.tensor([0.5, 0.25, 0.0]))
-    # expected depth: (0.5 * 1 + 0.25 * 2) / 0.75 = 1.3333; median: accumulated [0.5, 0.75] reaches 0.5 at t = 1.
-    torch.testing.assert_close(expected_depth(weights, t_mids), torch.tensor([4.0 / 3.0]))
-    assert median_depth(weights, t_mids).tolist() == [1.0]
-    # w = [0.25, 0.5, 0.25]: accumulated [0.25, 0.75, 1], median 2.
-    assert median_depth(torch.tensor([0.25, 0.5, 0.25]), torch.tensor([1.0, 2.0, 3.0])).tolist() == [2.0]
-    # RGBA [1, 0, 0, 0.5] over white: [1, 0.5, 0.5].
-    torch.testing.assert_close(blend_background(torch.tensor([1.0, 0.0, 0.0, 0.5]), "white"), torch.tensor([1.0, 0.5, 0.5]))
 
 
 def test_against_50_digit_decimal_reference():
@@ -350,63 +290,7 @@ def test_gradcheck_at_saturation(value):
 
 
 # ----------------------------------------------------------------------------------------------------------------
-# tier 2/3: packed scans, long batches, ray-length skew
-
-
-def test_segmented_scan_matches_loop_reference_under_skew():
-    """Ray lengths 0..16384 in one batch (several pieces per ray, two levels of pieces) against the per-ray loop.
-
-    Tolerance atol 2e-12: the same sums of up to 16384 terms of size <= ~10, in a different order (pieces, then
-    piece totals): rounding up to 16384 * 1.1e-16 = 1.8e-12 in the worst case; rtol 1e-12 as EXACT64.
-    """
-    counts = [0, 3, 16384, 1, 0, 700, 2, 5000, 0]
-    values, ray_indices = random_packed(counts, 7)
-    values = values.abs().requires_grad_()
-    out = exclusive_cumsum_packed(values, ray_indices, len(counts))
-    reference = reference_exclusive_cumsum_packed(values.detach(), ray_indices, len(counts))
-    torch.testing.assert_close(out, reference, rtol=1e-12, atol=2e-12)
-    cotangent = torch.randn_like(values)
-    (grad,) = torch.autograd.grad(out, values, cotangent)
-    expected = torch.zeros_like(values)
-    for ray in range(len(counts)):
-        c = cotangent[ray_indices == ray]
-        expected[ray_indices == ray] = torch.cat([c.flip(0).cumsum(0).flip(0)[1:], c.new_zeros(1)])[: c.numel()]
-    torch.testing.assert_close(grad, expected, rtol=1e-12, atol=2e-12)
-
-
-def test_global_float32_scan_cancels_and_segmented_does_not():
-    """The measurement behind the segmented scan: 1e6 packed samples, tau ~ U(0, 2) (sum ~ 1e6).
-
-    A global float32 cumsum minus per-ray offsets keeps only eps32 * prefix = 6e-8 * 1e6 = 0.06 of absolute
-    precision: measured max error ~5e-2 on per-ray sums of ~250. The segmented scan stays at float32 rounding of
-    the per-ray sum (relative 1e-7; asserted < 1e-6). Reference: the float64 global scan (error 1e-16 * 1e6 = 1e-10).
-    """
-    g = torch.Generator().manual_seed(8)
-    num_rays = 4096
-    counts = torch.randint(1, 488, (num_rays,), generator=g)
-    ray_indices = torch.repeat_interleave(torch.arange(num_rays), counts)
-    values = torch.rand(ray_indices.numel(), generator=g) * 2
-    assert ray_indices.numel() > 990_000
-    truth = exclusive_cumsum_packed(values.double(), ray_indices, num_rays, method="float64")
-    scale = truth.abs() + 1.0
-    global32 = exclusive_cumsum_packed(values, ray_indices, num_rays, method="float32_global")
-    segmented = exclusive_cumsum_packed(values, ray_indices, num_rays)
-    assert ((global32.double() - truth).abs() / scale).max() > 1e-4
-    assert ((segmented.double() - truth).abs() / scale).max() < 1e-6
-
-
-def test_segmented_scan_independent_of_neighbouring_rays():
-    """A ray's scan is the same bit for bit whatever precedes it: here 1e6 samples of tau = 1e30, or inf."""
-    values, ray_indices = random_packed([5, 7], 9, dtype=torch.float32)
-    values = values.abs()
-    alone = exclusive_cumsum_packed(values, ray_indices, 2)
-    for huge in (1e30, math.inf):
-        prefix = torch.full((1_000_000,), huge)
-        combined = exclusive_cumsum_packed(torch.cat([prefix, values]), torch.cat([torch.zeros(1_000_000, dtype=torch.long), ray_indices + 1]), 3)
-        assert torch.equal(combined[1_000_000:], alone)
-    # The float64 global scan does depend on them: inf - inf = nan for every later ray.
-    combined = exclusive_cumsum_packed(torch.cat([torch.full((3,), math.inf), values]), torch.cat([torch.zeros(3, dtype=torch.long), ray_indices + 1]), 3, method="float64")
-    assert torch.isnan(combined[3:]).any()
+# tier 2: packed weights against the per-ray loop
 
 
 def test_packed_weights_match_loop_reference():
@@ -542,15 +426,6 @@ def test_property_packed_equals_batched(logits, keep_seed):
             expected_depth(w_b, t_d, near=near, far=far),
             **tol,
         )
-        # Median: batched rays whose accumulation never reaches 0.5 take their last sample, emptied or not; compare
-        # the rays that reach it (well away from 0.5, so rounding cannot pick a neighbour).
-        acc = accumulate_along_rays(w_b)[:, 0].double()
-        cum = torch.cumsum(w_b.double(), -1)
-        safe = (acc > 0.5 + 1e-5) & ((cum - 0.5).abs() > 1e-5).all(-1)
-        if safe.any():
-            torch.testing.assert_close(
-                median_depth(w_p, t_d[keep], ray_indices, num_rays)[safe], median_depth(w_b, t_d)[safe], rtol=0, atol=0
-            )
 
 
 @HYP
@@ -634,7 +509,6 @@ def test_empty_rays_and_empty_batches():
     assert empty.grad.shape == (0,)
     assert exclusive_cumsum_packed(torch.zeros(0), no_rays, 0).shape == (0,)
     assert expected_depth(weights.detach(), torch.zeros(0), no_rays, 3).tolist() == [[0.0]] * 3
-    assert median_depth(weights.detach(), torch.zeros(0), no_rays, 3).tolist() == [[0.0]] * 3
     # Batched: no rays, and rays with no samples.
     for shape in [(0, 8), (4, 0), (0, 0)]:
         a = torch.zeros(shape, requires_grad=True)
@@ -642,139 +516,6 @@ def test_empty_rays_and_empty_batches():
         assert w.shape == shape and t.shape == shape
         (w.sum() + t.sum()).backward()
         assert a.grad.shape == shape
-
-
-def test_packed_median_and_empty_ray_depths():
-    # ray 0: w = [0.25, 0.5] (median at its second sample); ray 1: empty; ray 2: w = [0.1] never reaches 0.5.
-    weights = torch.tensor([0.25, 0.5, 0.1])
-    t_mids = torch.tensor([1.0, 2.0, 5.0])
-    ray_indices = torch.tensor([0, 0, 2])
-    assert median_depth(weights, t_mids, ray_indices, 3).tolist() == [[2.0], [5.0], [5.0]]
-    # expected depth: ray 0 (0.25 + 1) / 0.75 = 5/3; ray 1: 0 / eps clipped to min t = 1; ray 2: 0.5 / 0.1 = 5.
-    torch.testing.assert_close(expected_depth(weights, t_mids, ray_indices, 3), torch.tensor([[5.0 / 3.0], [1.0], [5.0]]))
-    torch.testing.assert_close(expected_depth(weights, t_mids, ray_indices, 3, near=0.0, far=4.0), torch.tensor([[5.0 / 3.0], [0.0], [4.0]]))
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# tier 2: nerfstudio semantics of composites and backgrounds
-
-
-def _ns_renderer(background, training):
-    renderer = ns_renderers.RGBRenderer(background_color=background)
-    renderer.train(training)
-    return renderer
-
-
-@pytest.mark.parametrize("background", ["white", "black", "random", "last_sample", "tensor"])
-@pytest.mark.parametrize("training", [True, False])
-def test_composite_rgb_matches_nerfstudio_rgb_renderer(background, training):
-    """composite_rgb == RGBRenderer.forward (train: no clamp, no nan_to_num; eval: both), batched and packed.
-
-    Tolerance: float32, atol 1e-6 (the same sums; nerfacc's index_add vs our index_add, ours in float32 too).
-    """
-    g = torch.Generator().manual_seed(13)
-    weights, _ = weights_from_logits(torch.randn(16, 24, generator=g) * 3)
-    rgb = torch.rand(16, 24, 3, generator=g) * 1.4 - 0.2  # outside [0, 1], so the eval clamp shows
-    rgb[0, 0, 0] = math.nan
-    bg = torch.tensor([0.1, 0.6, 0.9]) if background == "tensor" else background
-    expected = _ns_renderer(bg, training)(rgb=rgb, weights=weights[..., None])
-    ours = composite_rgb(weights, rgb, bg, training=training)
-    torch.testing.assert_close(ours, expected, rtol=0, atol=1e-6, equal_nan=True)
-    if background == "last_sample":
-        with pytest.raises(ValueError, match="last_sample"):
-            composite_rgb(weights.reshape(-1), rgb.reshape(-1, 3), bg, torch.arange(16).repeat_interleave(24), 16)
-        return
-    ray_indices = torch.arange(16).repeat_interleave(24)
-    expected_packed = _ns_renderer(bg, training)(
-        rgb=rgb.reshape(-1, 3), weights=weights.reshape(-1, 1), ray_indices=ray_indices, num_rays=16
-    )
-    ours_packed = composite_rgb(weights.reshape(-1), rgb.reshape(-1, 3), bg, ray_indices, 16, training=training)
-    torch.testing.assert_close(ours_packed, expected_packed, rtol=0, atol=1e-6, equal_nan=True)
-
-
-@pytest.mark.parametrize("background", ["white", "black", "random", "last_sample", "tensor"])
-def test_blend_background_matches_nerfstudio(background):
-    g = torch.Generator().manual_seed(14)
-    image = torch.rand(5, 7, 4, generator=g)
-    bg = torch.tensor([0.1, 0.6, 0.9]) if background == "tensor" else background
-    renderer = _ns_renderer(bg, True)
-    torch.testing.assert_close(blend_background(image, bg), renderer.blend_background(image), rtol=0, atol=0)
-    assert blend_background(image[..., :3], bg) is image[..., :3] or torch.equal(blend_background(image[..., :3], bg), image[..., :3])
-
-
-@pytest.mark.parametrize("background", ["white", "black", "random", "last_sample", "tensor"])
-@pytest.mark.parametrize("channels", [3, 4])
-def test_blend_for_loss_matches_nerfstudio_in_training(background, channels):
-    """Training: bit-identical to nerfstudio, random draws included (same seed, same rand_like call)."""
-    g = torch.Generator().manual_seed(15)
-    pred, acc = torch.rand(32, 3, generator=g), torch.rand(32, 1, generator=g)
-    gt = torch.rand(32, channels, generator=g)
-    bg = torch.tensor([0.1, 0.6, 0.9]) if background == "tensor" else background
-    torch.manual_seed(99)
-    expected = _ns_renderer(bg, True).blend_background_for_loss_computation(pred, acc, gt)
-    torch.manual_seed(99)
-    ours = blend_background_for_loss_computation(pred, acc, gt, bg, training=True)
-    for o, e in zip(ours, expected):
-        torch.testing.assert_close(o, e, rtol=0, atol=0)
-
-
-def test_blend_for_loss_random_in_eval_is_black():
-    """The one deliberate difference: "random" outside training blends on black (deterministic eval loss)."""
-    pred, acc, gt = torch.rand(8, 3), torch.rand(8, 1), torch.rand(8, 4)
-    pred_out, gt_out = blend_background_for_loss_computation(pred, acc, gt, "random", training=False)
-    assert torch.equal(pred_out, pred)
-    torch.testing.assert_close(gt_out, gt[:, :3] * gt[:, 3:], rtol=0, atol=0)
-    again = blend_background_for_loss_computation(pred, acc, gt, "random", training=False)
-    assert torch.equal(again[1], gt_out)
-
-
-def test_get_background_color_and_viewer_override():
-    expected = ns_renderers.RGBRenderer.get_background_color("white", shape=(4, 3), device=torch.device("cpu"))
-    assert torch.equal(get_background_color("white", (4, 3), "cpu"), expected)
-    assert get_background_color("black", (2, 3), "cpu", F64).dtype == F64
-    per_ray = torch.rand(4, 3)
-    assert torch.equal(get_background_color(per_ray, (4, 3), "cpu"), per_ray)
-    for bad, error in [("random", ValueError), ("last_sample", ValueError), ("purple", ValueError), (3, TypeError)]:
-        with pytest.raises(error):
-            get_background_color(bad, (4, 3), "cpu")
-    with pytest.raises(ValueError, match="broadcast"):
-        get_background_color(torch.rand(5, 3), (4, 3), "cpu")
-    # nerfstudio's viewer override replaces the background, as in RGBRenderer.
-    blue = torch.tensor([0.0, 0.0, 1.0])
-    weights, rgb = torch.tensor([[0.5]]), torch.zeros(1, 1, 3)
-    with ns_renderers.background_color_override_context(blue):
-        assert composite_rgb(weights, rgb, "white").tolist() == [[0.0, 0.0, 0.5]]
-        expected = _ns_renderer("white", False)(rgb=rgb, weights=weights[..., None])
-    assert composite_rgb(weights, rgb, "white").tolist() == [[0.5, 0.5, 0.5]]
-    assert expected.tolist() == [[0.0, 0.0, 0.5]]
-
-
-@pytest.mark.parametrize("packed", [False, True])
-def test_depths_and_accumulation_match_nerfstudio_and_nerfacc(packed):
-    g = torch.Generator().manual_seed(16)
-    weights, _ = weights_from_logits(torch.randn(16, 24, generator=g, dtype=F64) * 3)
-    deltas = torch.rand(16, 24, generator=g, dtype=F64) + 0.1
-    samples = ray_samples(deltas)
-    t_mids = ((samples.frustums.starts + samples.frustums.ends) / 2)[..., 0]
-    values = torch.rand(16, 24, 5, generator=g, dtype=F64)
-    if not packed:
-        for method, ours in (("expected", expected_depth(weights, t_mids)), ("median", median_depth(weights, t_mids))):
-            expected = ns_renderers.DepthRenderer(method)(weights[..., None], samples)
-            torch.testing.assert_close(ours, expected, **EXACT64)
-        torch.testing.assert_close(accumulate_along_rays(weights, values), nerfacc.accumulate_along_rays(weights, values), **EXACT64)
-        return
-    ray_indices = torch.arange(16).repeat_interleave(24)
-    flat = samples.flatten()
-    expected = ns_renderers.DepthRenderer("expected")(weights.reshape(-1, 1), flat, ray_indices=ray_indices, num_rays=16)
-    torch.testing.assert_close(expected_depth(weights.reshape(-1), t_mids.reshape(-1), ray_indices, 16), expected, **EXACT64)
-    torch.testing.assert_close(
-        median_depth(weights.reshape(-1), t_mids.reshape(-1), ray_indices, 16), median_depth(weights, t_mids), rtol=0, atol=0
-    )
-    torch.testing.assert_close(
-        accumulate_along_rays(weights.reshape(-1), values.reshape(-1, 5), ray_indices, 16),
-        nerfacc.accumulate_along_rays(weights.reshape(-1), values.reshape(-1, 5), ray_indices, 16),
-        **EXACT64,
-    )
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -816,48 +557,14 @@ def test_cutoff_constants():
 
 
 def test_module_import_is_light():
-    """rendering imports neither nerfstudio nor nerfacc (checked in a fresh interpreter)."""
+    """scan, transmittance and compositing import neither nerfstudio nor nerfacc (checked in a fresh interpreter)."""
     import subprocess
     import sys
 
-    code = "import sys, poro_nerfstudio.rendering; print(any(m.startswith(('nerfstudio', 'nerfacc')) for m in sys.modules))"
+    code = (
+        "import sys, poro_nerfstudio.scan, poro_nerfstudio.transmittance, poro_nerfstudio.compositing; "
+        "print(any(m.startswith(('nerfstudio', 'nerfacc')) for m in sys.modules))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False" and out.stderr == ""
-    assert rendering.__doc__ and ".. math::" in rendering.__doc__
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# "last_sample" background in the packed layout
-
-
-@pytest.mark.parametrize("training", [True, False])
-def test_last_sample_background_packed_matches_nerfstudio_batched(training):
-    """composite over last_sample_per_ray == nerfstudio's RGBRenderer("last_sample") on the same rays, batched."""
-    g = torch.Generator().manual_seed(21)
-    weights, _ = weights_from_logits(torch.randn(16, 24, generator=g) * 3)
-    rgb = torch.rand(16, 24, 3, generator=g)
-    expected = _ns_renderer("last_sample", training)(rgb=rgb, weights=weights[..., None])
-    ray_indices = torch.arange(16).repeat_interleave(24)
-    background = last_sample_per_ray(rgb.reshape(-1, 3), ray_indices, 16, torch.zeros(16, 3))
-    ours = composite_rgb(weights.reshape(-1), rgb.reshape(-1, 3), background, ray_indices, 16, training=training)
-    torch.testing.assert_close(ours, expected, rtol=0, atol=1e-6)
-
-
-def test_last_sample_per_ray_matches_a_loop_with_empty_rays():
-    g = torch.Generator().manual_seed(22)
-    counts = torch.tensor([3, 0, 1, 0, 5, 2])
-    ray_indices = torch.arange(6).repeat_interleave(counts)
-    values = torch.rand(int(counts.sum()), 3, generator=g, requires_grad=True)
-    empty = torch.full((6, 3), -1.0)
-    out = last_sample_per_ray(values, ray_indices, 6, empty)
-    for r in range(6):
-        mine = (ray_indices == r).nonzero()[:, 0]
-        expected = values[mine[-1]] if len(mine) else empty[r]
-        assert torch.equal(out[r], expected), r
-    out.sum().backward()  # the gradient reaches exactly the last sample of each non-empty ray
-    last = torch.tensor([2, 3, 8, 10])
-    expected_grad = torch.zeros_like(values)
-    expected_grad[last] = 1.0
-    assert torch.equal(values.grad, expected_grad)
-    none = last_sample_per_ray(torch.zeros(0, 3), torch.zeros(0, dtype=torch.long), 4, torch.ones(3))
-    assert torch.equal(none, torch.ones(4, 3))
+    assert transmittance.__doc__ and ".. math::" in transmittance.__doc__
