@@ -6,7 +6,7 @@
 
     u(x, d) = \\mathrm{MLP}_c([h_{1:}, \\mathrm{SH}(d), e_{\\text{image}}]), \\qquad c = \\sigma(u)
 
-``a`` is the porosity logit of ``DESIGN.md`` §1 (``rho`` is the fraction of a reference step ``delta0`` that is
+``a`` is the porosity logit of ``docs/design.md`` §1 (``rho`` is the fraction of a reference step ``delta0`` that is
 occupied); it is not a density. ``u`` is the colour head's pre-sigmoid output, which the MLE loss compares in logit
 space. The two heads are separate methods so that the model can run the colour head only on the samples that
 survive empty-space skipping and early termination.

@@ -1,6 +1,6 @@
 """Photometric losses for the porosity model: MSE on the composite, and the event maximum likelihood (MLE).
 
-MSE compares the composited colour with the pixel, as nerfacto does. MLE (DESIGN.md section 4, the proposal's
+MSE compares the composited colour with the pixel, as nerfacto does. MLE (docs/design.md §2, the proposal's
 equation (5) corrected) explains a ray's colour by *one* event: the ray stops in sample ``i`` (probability
 ``w_i``) and shows that sample's colour, or it escapes (probability ``T_N``) and shows the background. Colours
 are compared in logit space, ``z = logit(clamp(C_gt, eps, 1 - eps))`` against the colour head's pre-sigmoid
@@ -283,7 +283,7 @@ def mle_loss(
         ray_indices: the ray of each sample.
         num_rays: number of rays, ``gt_rgb.shape[0]``.
         deltas: sample lengths; ``None`` means every sample is ``delta0`` long.
-        delta0: reference step of the porosity (DESIGN.md section 1).
+        delta0: reference step of the porosity (docs/design.md §1).
         temp: soft-minimum temperature, ``> 0``; 1 = likelihood, ``-> 0`` = hard min.
         s: colour standard deviation in logit units, ``> 0``.
         eps: colour clamp, ``0 < eps < 0.5``.

@@ -1,4 +1,4 @@
-"""poro-nerfacto: nerfacto with the porosity model of ``DESIGN.md`` and no proposal networks.
+"""poro-nerfacto: nerfacto with the porosity model of ``docs/design.md`` and no proposal networks.
 
 One training step, for a batch of rays:
 
@@ -9,7 +9,7 @@ One training step, for a batch of rays:
 3. early termination: a no-grad pass of the rho head finds where each ray's transmittance falls below
    ``early_stop_eps``; the samples after that are dropped before anything is differentiated;
 4. the rho head (with grad) gives the logits ``a`` of the survivors, and the colour head runs on the survivors only;
-5. the porosity renderer (:mod:`poro_nerfstudio.rendering`) composites them in log space;
+5. the porosity renderer (:mod:`poro_nerfstudio.transmittance`, :mod:`poro_nerfstudio.compositing`) composites them in log space;
 6. the loss is MSE on the composite or the MLE loss over termination events (:mod:`poro_nerfstudio.losses`).
 """
 
@@ -33,7 +33,7 @@ from nerfstudio.models.base_model import Model, ModelConfig
 from nerfstudio.utils import colormaps
 
 from poro_nerfstudio import compositing, host_memory, losses, regularizers
-from poro_nerfstudio.scene import SCENE_BOUNDED_KEY, SCENE_NEAR_KEY, SCENE_REGION_KEY
+from poro_nerfstudio.scene import SCENE_BOUNDED_KEY, SCENE_NEAR_KEY, SCENE_REGION_KEY, SCENE_SPREAD_KEY, SURROUND_SPREAD
 from poro_nerfstudio.field import PoroField, initial_logit
 from poro_nerfstudio.geometry import ray_aabb_intersect
 from poro_nerfstudio.marching import march_rays
@@ -59,10 +59,10 @@ class PoroNerfactoModelConfig(ModelConfig):
     ================================  ===================  ====================  ==========================================
     contraction (``bounded``)         off                  nerfacto's (inf norm) the data's extent
     finely resolved cube              the scene box        ``focus_region``      what the cameras look at
+    ``focus_margin``                  (unused)             2 around, 1 facing    dtu_scan65 and horns at 300 s
     ``near_plane``                    0.05                 distance to the cube  dtu_scan65: no wall before the cameras
     ``grid_levels``                   1                    4 (box x 8)           nerfacc's cascade for unbounded scenes
     ``cone_angle``                    0                    1/256                 instant-ngp
-    appearance codes                  off                  on                    nerfacto's real-capture default
     ``background_color``              white                random                horns, 300 s: +1.4 dB over white
     ``min_weight``                    0                    1e-3                  nerfacc's ``alpha_thre``'s role
     ``max_samples_per_ray``           0 (no budget)        48                    horns: 10 s per step without it
@@ -94,8 +94,11 @@ class PoroNerfactoModelConfig(ModelConfig):
     bounded: Optional[bool] = None
     """Bounded scene (no contraction, one grid level, uniform steps). None: follow the data, i.e. bounded when every
     training camera lies outside the scene box (object-centric captures such as Blender's)."""
-    use_appearance_embedding: Optional[bool] = None
-    """Per-image appearance codes. None: on for unbounded (real) captures, off for bounded synthetic ones."""
+    use_appearance_embedding: bool = False
+    """Per-image appearance codes (nerfacto's real-capture default; renders use the mean code). Off: in 300 s on
+    horns 23.4 dB without them against 23.0 with (4 test views), on dtu_scan65 18.6 against 17.1 at 600 s (7 views),
+    where a training view rendered with the mean code fell from 28 dB (its batches, own code) to 21.4
+    (docs/real_captures.md). Turn it on for captures whose exposure changes between images."""
     appearance_embedding_dim: int = 32
     """Size of the per-image appearance code, when it is on."""
     camera_optimizer_mode: Literal["auto", "off", "SO3xR3", "SE3"] = "auto"
@@ -143,6 +146,14 @@ class PoroNerfactoModelConfig(ModelConfig):
     """Unbounded scenes: centre the finely resolved cube (the field's contraction and the occupancy grid's inner
     cascade) on what the training cameras look at, sized to their view there (:func:`poro_nerfstudio.scene.
     focus_region`), instead of the parser's box, which nerfstudio fits to the cameras. False: the parser's box."""
+    focus_margin: Optional[float] = None
+    """Unbounded scenes with a focus region: the finely resolved cube is the focus cube (a median view's width at
+    the focus distance, :func:`poro_nerfstudio.scene.focus_region`) scaled by this about its centre; the near plane
+    still follows the focus cube. Must be > 0. None: 2 for captures that go around their subject
+    (:func:`poro_nerfstudio.scene.axis_spread` >= :data:`poro_nerfstudio.scene.SURROUND_SPREAD`), 1 for
+    forward-facing ones. Chosen at 300 s on 7 test views of dtu_scan65 (spread 0.31: 18.6 / 21.6 / 20.4 dB with 1 / 2
+    / 3) and 4 of horns (spread 0.017: 23.4 / 22.2 / 20.6 dB with 1 / 2 / 4); two scenes, so the threshold between
+    them is a guess (docs/real_captures.md)."""
     mark_invisible_cells: bool = False
     """Unbounded scenes: mark the occupancy-grid cells no training camera sees as empty, never evaluated
     (:meth:`OccupancyGrid.mark_invisible_cells`). Off: on horns at 600 s it gave 10.37 dB on 2 test views against
@@ -187,7 +198,7 @@ class PoroNerfactoModelConfig(ModelConfig):
     # -- loss
     loss: Literal["mse", "mle"] = "mse"
     """Photometric loss: "mse" on the composited colour, or "mle", the maximum-likelihood loss over where each ray
-    terminates (DESIGN.md §4)."""
+    terminates (docs/design.md §2)."""
     mle_temp: float = 1.0
     """MLE temperature (> 0): 1 is the exact mixture likelihood, towards 0 the proposal's hard minimum."""
     mle_s: float = 1.0
@@ -223,6 +234,8 @@ class PoroNerfactoModelConfig(ModelConfig):
             raise ValueError(f"--pipeline.model.early-stop-eps must be in [0, 1), got {self.early_stop_eps}.")
         if self.max_samples_per_ray is not None and self.max_samples_per_ray < 0:
             raise ValueError(f"--pipeline.model.max-samples-per-ray must be >= 0 (0: no budget), got {self.max_samples_per_ray}.")
+        if self.focus_margin is not None and not self.focus_margin > 0:
+            raise ValueError(f"--pipeline.model.focus-margin must be > 0 (1: the focus cube itself), got {self.focus_margin}.")
         if self.occ_update_every < 1 or self.grid_resolution < 1:
             raise ValueError("--pipeline.model.occ-update-every and --pipeline.model.grid-resolution must be >= 1.")
 
@@ -247,7 +260,11 @@ class PoroNerfactoModel(Model):
         self.bounded = bool(metadata.get(SCENE_BOUNDED_KEY, False)) if cfg.bounded is None else cfg.bounded
         aabb = self.scene_box.aabb.float()
         if not self.bounded and cfg.focus_region and SCENE_REGION_KEY in metadata:
-            aabb = torch.as_tensor(metadata[SCENE_REGION_KEY]).float().reshape(2, 3)
+            view = torch.as_tensor(metadata[SCENE_REGION_KEY]).float().reshape(2, 3)
+            surround = float(metadata.get(SCENE_SPREAD_KEY, 0.0)) >= SURROUND_SPREAD
+            margin = cfg.focus_margin if cfg.focus_margin is not None else (2.0 if surround else 1.0)
+            centre, half = view.mean(dim=0), (view[1] - view[0]) / 2 * margin
+            aabb = torch.stack([centre - half, centre + half])
         self._setup_region = aabb.clone()
         self.register_load_state_dict_post_hook(PoroNerfactoModel._check_loaded_region)
         self.near_plane = cfg.near_plane
@@ -261,7 +278,7 @@ class PoroNerfactoModel(Model):
         self.background_color = self._per_scene(background, "white", "random")
         self.min_weight = self._per_scene(cfg.min_weight, 0.0, 1e-3)
         self.max_samples_per_ray = self._per_scene(cfg.max_samples_per_ray, 0, 48)
-        use_appearance = self._per_scene(cfg.use_appearance_embedding, False, True)
+        use_appearance = cfg.use_appearance_embedding
         camera_mode = cfg.camera_optimizer_mode
         if camera_mode == "auto":
             camera_mode = "off"
@@ -319,8 +336,9 @@ class PoroNerfactoModel(Model):
             raise ValueError(
                 f"This checkpoint's scene region {loaded.flatten().tolist()} differs from the one derived from the "
                 f"data now {module._setup_region.flatten().tolist()}: it was trained with other data or an older "
-                "poro-nerfacto. Load it with the data it was trained on; checkpoints of unbounded scenes from before "
-                "the focus region need --pipeline.model.focus-region False."
+                "poro-nerfacto. Load it with the data and the region options it was trained with: checkpoints of "
+                "unbounded scenes trained before the focus margin existed need --pipeline.model.focus-margin "
+                "1, from before the focus region --pipeline.model.focus-region False."
             )
 
     # -- nerfstudio hooks -------------------------------------------------------------------------------------------

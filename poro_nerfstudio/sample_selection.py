@@ -3,7 +3,7 @@
 Budget (:func:`thin_samples`). While the occupancy grid is still dense (the first minutes on an unbounded scene),
 a ray can march through 600 occupied lattice steps. A ray with ``N > B`` samples keeps one sample in each run of
 ``m = ceil(N / B)`` consecutive ones, which stands for the whole run: its step length becomes the run's summed
-length, so the porosity renderer (which is step-aware, ``DESIGN.md`` §2) integrates the same ray with a coarser
+length, so the porosity renderer (which is step-aware, ``docs/design.md`` §1) integrates the same ray with a coarser
 quadrature. Once the grid has carved empty space, rays have fewer than ``B`` samples and keep all of them.
 
 Termination (:func:`select_samples`).
@@ -16,7 +16,7 @@ carve (no training ray reaches them, so their rho never falls). Of those samples
     \\text{keep}_i \\iff T_i \\ge \\varepsilon_{stop} \\ \\wedge\\ w_i \\ge w_{min}, \\qquad
     T_i = \\exp\\Big(-\\sum_{j<i} \\tau_j\\Big), \\quad w_i = T_i (1 - e^{-\\tau_i})
 
-(``tau`` from the porosity logits, :func:`poro_nerfstudio.rendering.tau_from_logits`). :func:`select_samples`
+(``tau`` from the porosity logits, :func:`poro_nerfstudio.transmittance.tau_from_logits`). :func:`select_samples`
 computes this mask without evaluating the logits of samples after a ray's termination: round ``r`` evaluates the
 next ``first_round * 2^r`` samples of each ray still alive (``sum tau < -log eps_stop`` so far, samples left), so a
 ray that terminates after ``m`` samples costs fewer than ``2 m + first_round`` evaluations instead of all of its
@@ -141,7 +141,7 @@ def select_samples(
     Args:
         logits_fn: positions [m, 3] -> porosity logits [m] (the field's rho head), called under no_grad.
         positions, ray_indices, deltas: the packed samples, sorted by ray (the marcher's output).
-        num_rays, delta0: as for :func:`poro_nerfstudio.rendering.weights_from_logits_packed`.
+        num_rays, delta0: as for :func:`poro_nerfstudio.transmittance.weights_from_logits_packed`.
         early_stop_eps: drop samples whose transmittance is below this (0: no termination).
         min_weight: drop samples whose weight is below this (0: keep them).
         first_round: samples per ray in the first round; each round doubles it.

@@ -22,9 +22,17 @@ from nerfstudio.cameras.cameras import Cameras, CameraType
 SCENE_BOUNDED_KEY = "poro_scene_bounded"
 """Dataset metadata key (a bool): written by :class:`poro_nerfstudio.datamanager.PoroDataManager`, read by the model."""
 SCENE_REGION_KEY = "poro_scene_region"
-"""Dataset metadata key (a 2x3 tensor, :func:`focus_region`): written by the datamanager, read by the model."""
+"""Dataset metadata key (a 2x3 tensor, the focus cube of :func:`focus_region`, present only when there is one):
+written by the datamanager, read by the model, which scales it by ``focus_margin``."""
 SCENE_NEAR_KEY = "poro_scene_near"
 """Dataset metadata key (a float, :func:`focus_near_plane`): written by the datamanager, read by the model."""
+SCENE_SPREAD_KEY = "poro_scene_axis_spread"
+"""Dataset metadata key (a float, :func:`axis_spread` of the training cameras): written by the datamanager, read by
+the model (``focus_margin``)."""
+SURROUND_SPREAD = 0.1
+"""An :func:`axis_spread` at least this (the axes' rms angle to the principal viewing direction about 18 degrees or
+more) marks a capture that goes around its subject (an orbit, a DTU sphere cap), as opposed to a forward-facing one.
+horns: 0.017; dtu_scan65: 0.31."""
 MIN_FRONT_FRACTION = 0.9
 """:func:`focus_region` trusts the focus point when at least this fraction of cameras look towards it."""
 MIN_AXIS_SPREAD = 3e-3
@@ -40,6 +48,21 @@ def cameras_outside_box(camera_origins: Float[Tensor, "n 3"], aabb: Float[Tensor
     return bool(camera_origins.shape[0] > 0 and not inside.any())
 
 
+def axis_spread(directions: Float[Tensor, "n 3"]) -> float:
+    """How far the cameras' optical axes spread: the smallest eigenvalue of ``mean_i (I - d_i d_i^T)``, the mean
+    squared sine of the axes' angle to the principal viewing direction (0 for parallel axes; 2/3 for axes spread
+    evenly over the sphere). Float64; 0 for no cameras.
+
+    Example: two axes 90 degrees apart, along x and y: the eigenvalues of ``mean(I - d d^T)`` are 0.5, 0.5 and 1, so
+    0.5 (each is 45 degrees from the principal direction, sin^2 = 0.5).
+    """
+    if directions.shape[0] == 0:
+        return 0.0
+    d = torch.nn.functional.normalize(directions.double(), dim=-1)
+    projectors = torch.eye(3, dtype=torch.float64, device=d.device) - d[:, :, None] * d[:, None, :]
+    return float(torch.linalg.eigvalsh(projectors.mean(dim=0))[0])
+
+
 def focus_point(
     origins: Float[Tensor, "n 3"], directions: Float[Tensor, "n 3"]
 ) -> tuple[Float[Tensor, "3"], Float[Tensor, ""]]:
@@ -49,7 +72,7 @@ def focus_point(
               = \\Big(\\sum_i P_i\\Big)^{-1} \\sum_i P_i o_i, \\qquad P_i = I - d_i d_i^T
 
     (nerfstudio's ``focus`` centring does the same). Solved in float64. When the axes are (nearly) parallel the
-    point is ill-determined (smallest eigenvalue of ``sum_i P_i / n`` below :data:`MIN_AXIS_SPREAD`): then the mean
+    point is ill-determined (:func:`axis_spread` below :data:`MIN_AXIS_SPREAD`): then the mean
     origin is returned with a facing fraction of 0, so :func:`focus_region` falls back.
     """
     o = origins.double()
@@ -57,7 +80,7 @@ def focus_point(
     projectors = torch.eye(3, dtype=torch.float64, device=o.device) - d[:, :, None] * d[:, None, :]
     a = projectors.sum(dim=0)
     b = (projectors @ o[:, :, None]).sum(dim=0)[:, 0]
-    if float(torch.linalg.eigvalsh(a / o.shape[0])[0]) < MIN_AXIS_SPREAD:
+    if axis_spread(d) < MIN_AXIS_SPREAD:
         return origins.mean(dim=0), origins.new_zeros(())
     f = torch.linalg.solve(a, b)
     facing = (((f - o) * d).sum(dim=-1) > 0).double().mean()
@@ -68,9 +91,10 @@ def describe_scene(cameras: Cameras, aabb: Float[Tensor, "2 3"]) -> Dict[str, An
     """The dataset metadata the model reads, from the training cameras and the parser's scene box:
 
     - :data:`SCENE_BOUNDED_KEY`: :func:`cameras_outside_box`;
-    - :data:`SCENE_REGION_KEY`: :func:`focus_region`, or ``aabb`` when there is no trusted focus point or the
-      cameras are not all pinhole (the region reads pinhole fields of view);
-    - :data:`SCENE_NEAR_KEY`: :func:`focus_near_plane` of that region, or 0 when the region is ``aabb``.
+    - :data:`SCENE_REGION_KEY`: the focus cube, :func:`focus_region`; absent when there is no trusted focus point
+      or the cameras are not all pinhole (the cube reads pinhole fields of view): the model then keeps ``aabb``;
+    - :data:`SCENE_NEAR_KEY`: :func:`focus_near_plane` of that cube, or 0 without one;
+    - :data:`SCENE_SPREAD_KEY`: :func:`axis_spread` of the cameras' optical axes.
 
     Each camera's larger half-field-of-view tangent is ``max(cx, W - cx) / fx`` or ``max(cy, H - cy) / fy``.
     """
@@ -81,11 +105,14 @@ def describe_scene(cameras: Cameras, aabb: Float[Tensor, "2 3"]) -> Dict[str, An
     tan_half_fov = torch.maximum(half_width, half_height).reshape(-1).float()
     perspective = bool((cameras.camera_type == CameraType.PERSPECTIVE.value).all())
     region = focus_region(camera_to_worlds, tan_half_fov) if perspective else None
-    return {
+    metadata: Dict[str, Any] = {
         SCENE_BOUNDED_KEY: cameras_outside_box(camera_to_worlds[:, :3, 3], aabb),
-        SCENE_REGION_KEY: aabb.clone() if region is None else region,
         SCENE_NEAR_KEY: 0.0 if region is None else focus_near_plane(camera_to_worlds, region),
+        SCENE_SPREAD_KEY: axis_spread(-camera_to_worlds[:, :3, 2]),  # OpenGL cameras look along -z
     }
+    if region is not None:
+        metadata[SCENE_REGION_KEY] = region
+    return metadata
 
 
 def focus_region(

@@ -1,7 +1,7 @@
 r"""Optical thickness, transmittance and compositing weights from porosity logits, in log space (batched and packed).
 
 A sample ``i`` of a ray covers ``[t_i, t_i + delta_i)`` and carries a logit ``a_i``. With the reference step
-``delta0`` (DESIGN.md §1-2, proposal eq. 4):
+``delta0`` (docs/design.md §1, proposal eq. 4):
 
 .. math::
 

@@ -17,7 +17,7 @@ from torch import Tensor, nn
 from nerfstudio.cameras.rays import RayBundle
 from nerfstudio.data.scene_box import SceneBox
 
-from poro_nerfstudio.scene import SCENE_BOUNDED_KEY, SCENE_NEAR_KEY, SCENE_REGION_KEY
+from poro_nerfstudio.scene import SCENE_BOUNDED_KEY, SCENE_NEAR_KEY, SCENE_REGION_KEY, SCENE_SPREAD_KEY, SURROUND_SPREAD
 from poro_nerfstudio.model import PoroNerfactoModelConfig
 
 BOX = 1.5  # the Blender scene box, [-1.5, 1.5]^3
@@ -174,7 +174,10 @@ def test_per_scene_defaults(bounded):
                levels=model.occupancy_grid.levels)  # fmt: skip
     assert got == expected
     assert (model.field.spatial_distortion is None) == bounded
-    assert (model.field.embedding_appearance is None) == bounded
+    assert model.field.embedding_appearance is None  # off for every scene by default
+    assert PoroNerfactoModelConfig(use_appearance_embedding=True).setup(
+        scene_box=scene_box, num_train_data=4, metadata={SCENE_BOUNDED_KEY: bounded}
+    ).field.embedding_appearance.weight.shape == (4, 32)
 
 
 def test_random_background_trains_and_renders_black():
@@ -191,7 +194,7 @@ def test_unbounded_field_and_grid_follow_the_focus_region():
     """The datamanager's region, not the parser's box, is what contraction leaves as it is and the grid's inner level."""
     scene_box = SceneBox(aabb=torch.tensor([[-1.0] * 3, [1.0] * 3]))
     region = torch.tensor([[3.0, 4.0, 5.0], [5.0, 6.0, 7.0]])
-    model = PoroNerfactoModelConfig().setup(
+    model = PoroNerfactoModelConfig(focus_margin=1.0).setup(
         scene_box=scene_box, num_train_data=4, metadata={SCENE_BOUNDED_KEY: False, SCENE_REGION_KEY: region}
     )
     points = torch.tensor([[4.0, 5.0, 6.0], [5.0, 6.0, 7.0], [3.0, 4.0, 5.0], [0.0, 0.0, 0.0]])
@@ -201,6 +204,17 @@ def test_unbounded_field_and_grid_follow_the_focus_region():
     torch.testing.assert_close(got[2], torch.full((3,), 0.25))
     assert bool((got[3] < 0.25).all())  # the parser's origin is outside the region now: contracted
     torch.testing.assert_close(model.occupancy_grid.aabbs[0], region.flatten())
+    wide = PoroNerfactoModelConfig(focus_margin=2.0).setup(
+        scene_box=scene_box, num_train_data=4, metadata={SCENE_BOUNDED_KEY: False, SCENE_REGION_KEY: region}
+    )  # the focus cube scaled about its centre (4, 5, 6): half-size 1 -> 2
+    torch.testing.assert_close(wide.field.aabb.flatten(), torch.tensor([2.0, 3.0, 4.0, 6.0, 7.0, 8.0]))
+    torch.testing.assert_close(wide.occupancy_grid.aabbs[0], wide.field.aabb.flatten())
+    margin = lambda spread: PoroNerfactoModelConfig().setup(  # noqa: E731
+        scene_box=scene_box, num_train_data=4,
+        metadata={SCENE_BOUNDED_KEY: False, SCENE_REGION_KEY: region, SCENE_SPREAD_KEY: spread},
+    ).field.aabb.flatten()
+    torch.testing.assert_close(margin(SURROUND_SPREAD), wide.field.aabb.flatten())  # around the subject: 2
+    torch.testing.assert_close(margin(SURROUND_SPREAD / 2), region.flatten())  # forward-facing: 1
     off = PoroNerfactoModelConfig(focus_region=False).setup(
         scene_box=scene_box, num_train_data=4, metadata={SCENE_BOUNDED_KEY: False, SCENE_REGION_KEY: region}
     )

@@ -12,6 +12,9 @@ from poro_nerfstudio.scene import (
     SCENE_BOUNDED_KEY,
     SCENE_NEAR_KEY,
     SCENE_REGION_KEY,
+    SCENE_SPREAD_KEY,
+    SURROUND_SPREAD,
+    axis_spread,
     cameras_outside_box,
     describe_scene,
     focus_near_plane,
@@ -48,7 +51,7 @@ def test_describe_scene_writes_what_the_model_reads():
     torch.testing.assert_close(meta[SCENE_REGION_KEY], region)
     assert meta[SCENE_NEAR_KEY] == focus_near_plane(c2w, region) > 0 and not meta[SCENE_BOUNDED_KEY]
     fisheye = describe_scene(pinhole_cameras(c2w, CameraType.FISHEYE), box)
-    torch.testing.assert_close(fisheye[SCENE_REGION_KEY], box)
+    assert SCENE_REGION_KEY not in fisheye  # the model keeps the parser's box
     assert fisheye[SCENE_NEAR_KEY] == 0.0
 
 
@@ -86,7 +89,7 @@ def test_inward_room_falls_back_to_the_box():
     box = torch.tensor([[-1.0] * 3, [1.0] * 3])
     assert focus_region(c2w, torch.full((12,), 0.6)) is None
     meta = describe_scene(pinhole_cameras(c2w), box)
-    torch.testing.assert_close(meta[SCENE_REGION_KEY], box)
+    assert SCENE_REGION_KEY not in meta  # the model keeps the parser's box
     assert meta[SCENE_NEAR_KEY] == 0.0 and not meta[SCENE_BOUNDED_KEY]
 
 
@@ -112,3 +115,26 @@ def test_nearly_parallel_axes_fall_back_to_the_box():
     origins = torch.cat([torch.rand(20, 1, generator=g) * 2 - 1, torch.zeros(20, 1), torch.rand(20, 1, generator=g)], -1)
     targets = origins + torch.tensor([0.0, 10.0, 0.0]) + 0.05 * torch.randn(20, 3, generator=g)  # ~0.3 deg of noise
     assert focus_region(look_at(origins, targets), torch.full((20,), 0.6)) is None
+
+
+def test_axis_spread_against_its_closed_form():
+    """Parallel axes: 0; two axes 90 degrees apart: sin^2(45 deg) = 0.5; axes on a cone of half-angle 30 degrees about
+    z (evenly in azimuth): the principal direction is z, each axis is 30 degrees off it, sin^2 = 0.25."""
+    assert axis_spread(torch.tensor([[0.0, 0.0, 1.0]] * 5)) < 1e-12
+    assert abs(axis_spread(torch.tensor([[1.0, 0.0, 0.0], [0.0, 2.0, 0.0]])) - 0.5) < 1e-12
+    phi = torch.linspace(0, 2 * math.pi, 13)[:-1].double()
+    cone = torch.stack([0.5 * phi.cos(), 0.5 * phi.sin(), torch.full_like(phi, 3**0.5 / 2)], dim=-1)
+    assert abs(axis_spread(cone) - 0.25) < 1e-12
+    assert axis_spread(torch.zeros(0, 3)) == 0.0
+
+
+def test_describe_scene_tells_an_orbit_from_a_forward_facing_rig():
+    box = torch.tensor([[-1.0] * 3, [1.0] * 3])
+    angles = torch.linspace(0, 2 * math.pi, 9)[:-1]
+    orbit = look_at(torch.stack([0.8 * angles.cos(), 0.8 * angles.sin(), torch.full((8,), 0.3)], dim=-1), torch.zeros(3))
+    assert describe_scene(pinhole_cameras(orbit), box)[SCENE_SPREAD_KEY] >= SURROUND_SPREAD
+    grid = torch.stack(torch.meshgrid(torch.linspace(-0.5, 0.5, 3), torch.linspace(-0.5, 0.5, 3), indexing="ij"), -1)
+    flat = grid.reshape(-1, 2)
+    rig = torch.stack([flat[:, 0], torch.zeros(9), flat[:, 1]], dim=-1)  # a 3x3 rig in y = 0, looking at a point 4 ahead
+    facing = describe_scene(pinhole_cameras(look_at(rig, torch.tensor([0.0, 4.0, 0.0]))), box)
+    assert 0 < facing[SCENE_SPREAD_KEY] < SURROUND_SPREAD and SCENE_REGION_KEY in facing
