@@ -3,7 +3,8 @@
 - ``BUNDLED_SCENE``: a 100x100 copy of the CC-0 Blender ``mic`` scene (50 train, 4 val and 25 test views, the test
   views being every 8th of the original 200), made by ``tools/make_bundled_scene.py``. With no ``--data``,
   ``ns-train poro-nerfacto`` trains on it.
-- :class:`PoroAutoDataParserConfig`: the method's default; detects a Blender, nerfstudio or COLMAP folder.
+- :class:`PoroAutoDataParserConfig`: the method's default; detects a Blender, nerfstudio or COLMAP folder, and checks
+  a transforms file and its images before parsing (:mod:`poro_nerfstudio.data_checks`).
 - :class:`PoroBlenderDataParserConfig` (``poro-blender-data``): nerfstudio's Blender parser, plus a clear error when the
   data folder or a ``transforms_<split>.json`` is missing, and ``test_every`` to evaluate on every n-th test view
   (the project's benchmark protocol is every 8th).
@@ -21,6 +22,8 @@ import torch
 
 from nerfstudio.data.dataparsers.blender_dataparser import Blender, BlenderDataParserConfig
 from nerfstudio.plugins.registry_dataparser import DataParserSpecification
+
+from poro_nerfstudio.data_checks import check_transforms
 
 BUNDLED_SCENE = Path(__file__).resolve().parent / "scene_data" / "mic_100"
 
@@ -59,6 +62,7 @@ class PoroBlender(Blender):
                 "transforms_train.json, transforms_val.json and transforms_test.json. For other captures pick "
                 "another dataparser, e.g. `ns-train poro-nerfacto --data DIR nerfstudio-data`."
             )
+        check_transforms(transforms, image_suffix=".png")  # Blender's file_path has no extension
         outputs = super()._generate_dataparser_outputs(split)
         if split == "test" and self.config.test_every > 1:
             keep = torch.arange(0, len(outputs.image_filenames), self.config.test_every)
@@ -134,6 +138,8 @@ class PoroAutoDataParserConfig(PoroBlenderDataParserConfig):
                                                scale_factor=self.scale_factor)
         if kind == "nerfstudio":
             from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
+
+            check_transforms(path if path.suffix == ".json" else path / "transforms.json")
 
             return NerfstudioDataParserConfig(data=path)
         from nerfstudio.data.dataparsers.colmap_dataparser import ColmapDataParserConfig

@@ -234,6 +234,11 @@ class PoroNerfactoModelConfig(ModelConfig):
             raise ValueError(f"--pipeline.model.early-stop-eps must be in [0, 1), got {self.early_stop_eps}.")
         if self.max_samples_per_ray is not None and self.max_samples_per_ray < 0:
             raise ValueError(f"--pipeline.model.max-samples-per-ray must be >= 0 (0: no budget), got {self.max_samples_per_ray}.")
+        if self.near_plane is not None and not self.near_plane < self.far_plane:
+            raise ValueError(
+                f"--pipeline.model.near-plane ({self.near_plane}) must be below --pipeline.model.far-plane "
+                f"({self.far_plane}): no ray would have a sample. Leave near-plane unset to follow the data."
+            )
         if self.focus_margin is not None and not self.focus_margin > 0:
             raise ValueError(f"--pipeline.model.focus-margin must be > 0 (1: the focus cube itself), got {self.focus_margin}.")
         if self.occ_update_every < 1 or self.grid_resolution < 1:

@@ -8,15 +8,21 @@
 - **No numpy in checkpoints.** nerfstudio's ``ExponentialDecayScheduler`` stores numpy floats in its state dict;
   ``torch.load`` in torch >= 2.6 defaults to ``weights_only=True`` and refuses them, which breaks ``ns-eval``,
   ``ns-render`` and resuming. Every numpy scalar or array is converted to Python or torch before saving.
+- **Interrupts save.** SIGINT (Ctrl-C) or SIGTERM (what a scheduler sends before it kills a job) during training
+  lets the current iteration finish, writes a checkpoint of it (atomically) and exits with status 128 + the signal
+  (130, 143); ``ns-train ... --load-dir <run>/nerfstudio_models`` resumes from it. A second signal exits at once
+  (the checkpoints already written are whole). nerfstudio's own launcher only prints a ``KeyboardInterrupt``.
 - **Non-finite guard.** A NaN or Inf in the loss or in a gradient stops training before the optimiser step, with an
-  error naming the step and the tensor. No checkpoint is written after it, so the last checkpoint holds good state.
+  error naming the step and the tensor; no checkpoint is written after it, so the last checkpoint holds good state.
+  It is hooked into nerfstudio's own ``train_iteration``, not a copy of it, so ``--log-gradients`` works as there.
 """
 
 from __future__ import annotations
 
-import functools
 import math
 import os
+import signal
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional, Type
@@ -24,7 +30,8 @@ from typing import Any, Optional, Type
 import numpy as np
 import torch
 
-from nerfstudio.engine.trainer import TRAIN_INTERATION_OUTPUT, Trainer, TrainerConfig
+from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackLocation
+from nerfstudio.engine.trainer import Trainer, TrainerConfig
 from nerfstudio.utils.rich_utils import CONSOLE
 
 
@@ -120,7 +127,9 @@ class PoroTrainer(Trainer):
                     "(--train-epochs, --min-num-iterations, --max-num-iterations)."
                 )
             cfg.max_num_iterations = chosen
-        return super().setup_optimizers()
+        optimizers = super().setup_optimizers()
+        self._guard_optimizer_step(optimizers)
+        return optimizers
 
     def __init__(self, config: TrainerConfig, local_rank: int = 0, world_size: int = 1) -> None:
         if config.machine.device_type == "cuda" and not torch.cuda.is_available():
@@ -130,6 +139,44 @@ class PoroTrainer(Trainer):
             config.mixed_precision = False
         super().__init__(config, local_rank=local_rank, world_size=world_size)
         self._nonfinite = False
+        self._interrupted: Optional[int] = None  # the signal received during training, if any
+
+    def setup(self, test_mode="val") -> None:
+        super().setup(test_mode=test_mode)
+        self.callbacks.append(
+            TrainingCallback([TrainingCallbackLocation.AFTER_TRAIN_ITERATION], self._save_and_exit_if_interrupted)
+        )
+
+    def train(self) -> None:
+        """nerfstudio's training loop, with SIGINT and SIGTERM turned into a checkpoint and a clean exit."""
+        if threading.current_thread() is not threading.main_thread():  # signal handlers are the main thread's
+            return super().train()
+        previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            super().train()
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+
+    def _on_signal(self, signum: int, frame) -> None:
+        if self._interrupted is not None:
+            CONSOLE.print(f"[red]{signal.Signals(signum).name} again: exiting now, without saving this step.")
+            raise SystemExit(128 + signum)
+        self._interrupted = signum
+        CONSOLE.print(
+            f"[yellow]{signal.Signals(signum).name}: saving a checkpoint after this iteration, then exiting "
+            "(send it again to exit at once)."
+        )
+
+    def _save_and_exit_if_interrupted(self, step: int) -> None:
+        if self._interrupted is None:
+            return
+        self.save_checkpoint(step)
+        CONSOLE.print(
+            f"Saved step {step} to {self.checkpoint_dir}. Resume with the same command and "
+            f"--load-dir {self.checkpoint_dir}"
+        )
+        raise SystemExit(128 + self._interrupted)
 
     def save_checkpoint(self, step: int) -> None:
         if self._nonfinite:
@@ -150,32 +197,27 @@ class PoroTrainer(Trainer):
                 if f != ckpt_path:
                     f.unlink()
 
-    def train_iteration(self, step: int) -> TRAIN_INTERATION_OUTPUT:
-        """nerfstudio's iteration, with :func:`check_finite` between the backward pass and the optimiser step."""
-        needs_zero = [
-            group for group in self.optimizers.parameters.keys() if step % self.gradient_accumulation_steps[group] == 0
-        ]
-        self.optimizers.zero_grad_some(needs_zero)
-        device_type = self.device.split(":")[0]
-        device_type = "cpu" if device_type == "mps" else device_type
-        with torch.autocast(device_type=device_type, enabled=self.mixed_precision):
-            _, loss_dict, metrics_dict = self.pipeline.get_train_loss_dict(step=step)
-            loss = functools.reduce(torch.add, loss_dict.values())
-        self.grad_scaler.scale(loss).backward()  # type: ignore
-        if not self.mixed_precision:  # with a grad scaler, Inf gradients are expected and the step is skipped
-            try:
-                check_finite(step, loss_dict, self.pipeline.model.named_parameters())
-            except NonFiniteError:
-                self._nonfinite = True
-                raise
-        needs_step = [
-            group
-            for group in self.optimizers.parameters.keys()
-            if step % self.gradient_accumulation_steps[group] == self.gradient_accumulation_steps[group] - 1
-        ]
-        self.optimizers.optimizer_scaler_step_some(self.grad_scaler, needs_step)
-        scale = self.grad_scaler.get_scale()
-        self.grad_scaler.update()
-        if scale <= self.grad_scaler.get_scale():
-            self.optimizers.scheduler_step_all(step)
-        return loss, loss_dict, metrics_dict  # type: ignore
+    def _guard_optimizer_step(self, optimizers) -> None:
+        """Run :func:`check_finite` inside nerfstudio's own ``train_iteration``, between its backward pass and its
+        optimiser step: the pipeline's loss dict is recorded as it is computed, and the step is wrapped."""
+        pipeline = self.pipeline
+        compute_losses = pipeline.get_train_loss_dict
+        step_some = optimizers.optimizer_scaler_step_some
+        seen: dict = {}
+
+        def recorded_losses(step: int):
+            out = compute_losses(step=step)
+            seen["step"], seen["losses"] = step, out[1]
+            return out
+
+        def checked_step(grad_scaler, param_groups):
+            if not self.mixed_precision and "losses" in seen:  # with a grad scaler, Inf gradients skip the step
+                try:
+                    check_finite(seen["step"], seen["losses"], pipeline.model.named_parameters())
+                except NonFiniteError:
+                    self._nonfinite = True
+                    raise
+            return step_some(grad_scaler, param_groups)
+
+        pipeline.get_train_loss_dict = recorded_losses
+        optimizers.optimizer_scaler_step_some = checked_step

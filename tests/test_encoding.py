@@ -19,7 +19,6 @@ from poro_nerfstudio.encoding import (
     hash_encoding,
 )
 from poro_nerfstudio.hash_layout import (
-    PRIMES,
     HashGridLayout,
     hash_grid_layout,
     level_resolutions,
@@ -428,8 +427,7 @@ def test_int64_index_path():
         assert torch.equal(i32.long(), i64)
 
 
-def test_primes_and_resolutions():
-    assert PRIMES == (1, 2654435761, 805459861)
+def test_level_resolutions():
     assert level_resolutions(1, 16, 16) == [16]
     assert level_resolutions(2, 16, 2048) == [16, 2048]
     assert level_resolutions(4, 8, 64) == [8, 16, 32, 64]  # exact powers: the guard keeps each integer

@@ -1,11 +1,12 @@
 """Tier 2, behaviour: retain_freed_memory keeps freed blocks for reuse, so re-allocating does not fault pages in.
 
 Each case is a fresh interpreter (the setting is process-wide and cannot be undone). The child allocates, fills and
-frees a 64 MiB tensor 32 times and counts minor page faults (``getrusage``) over the last four: without the
-setting glibc ``mmap``s and ``munmap``s every such block, so each round faults in all 16,384 of its 4 KiB pages;
+frees a 64 MiB tensor 48 times and counts the minor page faults (``getrusage``) of each round: without the
+setting glibc ``mmap``s and ``munmap``s every such block, so every round faults in all 16,384 of its 4 KiB pages;
 with it, once the heap has grown to its working size, the rounds reuse it and fault almost nothing. How many rounds
-that takes depends on what the process allocated before (measured: 3 in one venv, 7 and 8 in another), so the
-first 28 are not counted. No timing is measured.
+the heap takes to settle depends on what the process allocated before, so the test does not fix it: it asserts that
+with the setting the rounds settle (a round faults in fewer than an eighth of a block) and stay settled to the end,
+and that without it no round ever does. No timing is measured.
 """
 
 from __future__ import annotations
@@ -26,13 +27,12 @@ again = host_memory.retain_freed_memory() if sys.argv[1] == "on" else None
 def block():
     x = torch.ones(16 << 20)  # 64 MiB of float32, every page written
     del x
-for _ in range(28):  # the heap grows to its working size (measured: glibc settles within 8 rounds)
+per_round = []
+for _ in range(48):
+    f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     block()
-f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-for _ in range(4):
-    block()
-f1 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-print(json.dumps({"applied": applied, "again": again, "faults": f1 - f0}))
+    per_round.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
+print(json.dumps({"applied": applied, "again": again, "faults": per_round}))
 """
 
 PAGES = (64 << 20) // 4096  # 16,384 pages of 4 KiB in one block
@@ -49,8 +49,11 @@ def faults(mode: str) -> dict:
 def test_retained_memory_is_reused_without_page_faults():
     off, on = faults("off"), faults("on")
     assert on["applied"] is True and on["again"] is True  # idempotent: the second call reports the same
-    assert off["faults"] >= 4 * PAGES  # four 64 MiB blocks, each faulted in afresh (huge pages would need madvise)
-    assert on["faults"] < PAGES / 8  # reused: a small fraction of one block's pages
+    assert min(off["faults"]) >= PAGES  # every 64 MiB block faulted in afresh (huge pages would need madvise)
+    settled = [n < PAGES / 8 for n in on["faults"]]  # reused: a small fraction of one block's pages
+    assert True in settled, on["faults"]
+    first = settled.index(True)
+    assert all(settled[first:]) and len(settled) - first >= 8, on["faults"]  # and it stays reused
 
 
 def test_without_glibc_nothing_changes(monkeypatch: pytest.MonkeyPatch):

@@ -251,3 +251,22 @@ def test_a_checkpoint_from_another_region_is_refused():
     other = PoroNerfactoModelConfig().setup(scene_box=scene_box, num_train_data=4, metadata=meta(0.0))
     with pytest.raises(ValueError, match="focus-region False"):
         other.load_state_dict(a.state_dict())
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        (dict(near_plane=2.0, far_plane=1.0), r"near-plane \(2.0\) must be below --pipeline.model.far-plane"),
+        (dict(focus_margin=0.0), "focus-margin must be > 0"),
+        (dict(min_weight=1.0), "min-weight must be in"),
+        (dict(mle_eps=0.5), "mle-eps must be in"),
+        (dict(max_samples_per_ray=-1), "max-samples-per-ray must be >= 0"),
+        (dict(init_accumulation=1.0), "init-accumulation must be in"),
+        (dict(early_stop_eps=1.0), "early-stop-eps must be in"),
+    ],
+    ids=["near>=far", "focus_margin", "min_weight", "mle_eps", "budget", "init_accumulation", "early_stop"],
+)
+def test_bad_config_values_fail_when_the_config_is_built(kwargs, message):
+    """Before any data is read or any step is taken: the config's own checks, each naming the flag."""
+    with pytest.raises(ValueError, match=message):
+        PoroNerfactoModelConfig(**kwargs)

@@ -55,10 +55,11 @@ def test_check_finite_names_the_step_and_the_tensor():
         check_finite(9, {"rgb_loss": torch.tensor(0.5)}, good.named_parameters())
 
 
-def test_training_stops_on_nan_and_writes_no_bad_checkpoint(tmp_path: Path, monkeypatch):
-    from nerfstudio.plugins.registry import discover_methods
-
+def tiny_trainer(tmp_path: Path, log_gradients: bool = False):
+    """poro-nerfacto's registered config on the bundled scene, tiny (this checks the trainer, not quality)."""
     import copy
+
+    from nerfstudio.plugins.registry import discover_methods
 
     config = copy.deepcopy(discover_methods()[0]["poro-nerfacto"])  # never mutate the registered config
     config.output_dir = tmp_path
@@ -68,11 +69,26 @@ def test_training_stops_on_nan_and_writes_no_bad_checkpoint(tmp_path: Path, monk
     config.steps_per_save = 1
     config.save_only_latest_checkpoint = False
     config.steps_per_eval_batch = config.steps_per_eval_image = config.steps_per_eval_all_images = 10**6
+    config.log_gradients = log_gradients  # nerfstudio: --log-gradients
     config.pipeline.datamanager.train_num_rays_per_batch = 64
     model = config.pipeline.model
-    model.num_levels, model.grid_resolution, model.delta0 = 4, 16, 0.05  # tiny: this checks the guard, not quality
+    model.num_levels, model.grid_resolution, model.delta0 = 4, 16, 0.05
     trainer = config.setup(local_rank=0, world_size=1)
     trainer.setup()
+    return trainer
+
+
+def test_nerfstudio_iteration_runs_with_the_guard_and_logs_gradients(tmp_path: Path):
+    """The guard is a hook on nerfstudio's own train_iteration, so its --log-gradients block runs."""
+    trainer = tiny_trainer(tmp_path, log_gradients=True)
+    before = trainer.pipeline.model.field.encoding.table.detach().clone()
+    _, _, metrics = trainer.train_iteration(0)
+    assert float(metrics["Gradients/Total"]) > 0 and "Gradients/field.encoding.table" in metrics
+    assert not torch.equal(before, trainer.pipeline.model.field.encoding.table), "the optimiser stepped"
+
+
+def test_training_stops_on_nan_and_writes_no_bad_checkpoint(tmp_path: Path, monkeypatch):
+    trainer = tiny_trainer(tmp_path)
     real = trainer.pipeline.model.get_loss_dict
 
     def poisoned(outputs, batch, metrics_dict=None):

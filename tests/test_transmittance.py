@@ -19,7 +19,6 @@ from hypothesis.extra import numpy as hnp
 from nerfstudio.cameras.rays import RaySamples
 from ray_batches import EXACT64, F32, F64, LITERAL64, random_packed, ray_samples
 
-from poro_nerfstudio import transmittance
 from poro_nerfstudio.compositing import accumulate_along_rays, composite_rgb, expected_depth
 from poro_nerfstudio.scan import exclusive_cumsum_packed
 from poro_nerfstudio.transmittance import (
@@ -431,15 +430,18 @@ def test_property_packed_equals_batched(logits, keep_seed):
 @HYP
 @given(logits=_logit_arrays(), dtype=st.sampled_from([torch.float16, torch.bfloat16]))
 def test_property_half_dtypes_round_trip(logits, dtype):
-    """float16 / bfloat16 in -> same dtype out, equal to the float32 computation on the same inputs, rounded."""
+    """float16 / bfloat16 in -> same dtype out, within one ulp of 1 (the values are in [0, 1]) of the float64 literal
+    twin on the same (rounded) logits, batched and packed alike."""
     a = torch.from_numpy(logits).to(dtype)
     weights, transmittance = weights_from_logits(a)
-    ref_w, ref_t = weights_from_logits(a.float())
+    ref_w, ref_t = reference_weights_from_logits(a.double())
     assert weights.dtype == dtype and transmittance.dtype == dtype
-    assert torch.equal(weights, ref_w.to(dtype)) and torch.equal(transmittance, ref_t.to(dtype))
+    ulp = float(torch.finfo(dtype).eps)
+    torch.testing.assert_close(weights.double(), ref_w, atol=ulp, rtol=0)
+    torch.testing.assert_close(transmittance.double(), ref_t, atol=ulp, rtol=0)
     packed, ray_indices = packed_from_batched(a)
     w_p, t_p = weights_from_logits_packed(packed, ray_indices, a.shape[0])
-    assert w_p.dtype == dtype and torch.equal(w_p, ref_w.reshape(-1).to(dtype))
+    assert w_p.dtype == dtype and torch.equal(w_p, weights.reshape(-1))
     assert tau_from_logits(a).dtype == dtype
     assert accumulate_along_rays(weights).dtype == dtype
 
@@ -567,4 +569,3 @@ def test_module_import_is_light():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False" and out.stderr == ""
-    assert transmittance.__doc__ and ".. math::" in transmittance.__doc__

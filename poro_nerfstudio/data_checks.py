@@ -1,0 +1,112 @@
+"""Checks of a capture's files before nerfstudio parses them: each problem named, with its file or frame and a fix.
+
+nerfstudio's parsers fail on bad input deep inside (``IndexError: too many indices`` for an empty ``frames`` list,
+a ``torch.stack`` error in collation for images of mixed sizes, a traceback for invalid JSON). These checks run when
+the dataparser is set up, before any image is loaded for training, and raise :class:`DataError` (a ``ValueError``).
+
+Contract: :func:`check_transforms` reads the JSON and the image *headers* only (PIL reads the size without decoding
+the pixels), so it costs milliseconds per image. It checks what every frame needs (``file_path`` and a 4x4 or 3x4
+``transform_matrix`` of finite numbers), that each image exists (or a downscaled copy in ``images_2``, ``_4`` or
+``_8``, which nerfstudio-data also reads), and that all images of a file have one size. Where it breaks: per-frame
+``w``/``h`` in the json are not compared with the files (nerfstudio reads those).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Optional
+
+DOWNSCALED = (2, 4, 8)
+"""nerfstudio-data's downscaled image folders: ``images_2`` etc. beside ``images``."""
+
+
+class DataError(ValueError):
+    """The capture's files cannot be trained on as they are; the message says which file and what to do."""
+
+
+def load_json(path: Path) -> dict:
+    """The parsed JSON object in ``path``, or :class:`DataError` naming the file and the line of a syntax error."""
+    try:
+        text = path.read_text()
+    except OSError as err:
+        raise DataError(f"{path}: cannot read it ({err.strerror}). Check the path passed to --data.") from err
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise DataError(
+            f"{path} is not valid JSON: {err.msg} at line {err.lineno}, column {err.colno}. Fix the file (or re-run "
+            "ns-process-data, which writes it)."
+        ) from err
+    if not isinstance(data, dict):
+        raise DataError(f"{path}: expected a JSON object with a 'frames' list, got a {type(data).__name__}.")
+    return data
+
+
+def _image_path(base: Path, file_path: str) -> Optional[Path]:
+    """The image a frame names, or a downscaled copy of it; None when neither exists."""
+    path = base / file_path
+    if path.is_file():
+        return path
+    for factor in DOWNSCALED:
+        copy = path.parent.with_name(f"{path.parent.name}_{factor}") / path.name
+        if copy.is_file():
+            return copy
+    return None
+
+
+def _check_matrix(path: Path, index: int, matrix) -> None:
+    rows = matrix if isinstance(matrix, list) else None
+    ok = rows is not None and len(rows) in (3, 4) and all(isinstance(r, list) and len(r) == 4 for r in rows)
+    if ok:
+        ok = all(isinstance(v, (int, float)) and math.isfinite(v) for r in rows for v in r)
+    if not ok:
+        raise DataError(
+            f"{path}: frame {index} has a transform_matrix that is not a 4x4 (or 3x4) list of finite numbers: "
+            f"{str(matrix)[:80]}. Each frame needs its camera-to-world matrix (OpenGL convention)."
+        )
+
+
+def check_transforms(path: Path, image_suffix: str = "") -> int:
+    """Check a transforms file (nerfstudio's ``transforms.json`` or Blender's ``transforms_<split>.json``) and the
+    images it names; return the number of frames. ``image_suffix`` is appended to each ``file_path`` (Blender's
+    json names images without ``.png``).
+
+    Example: ``{"frames": []}`` -> DataError "... has no frames ..."; a frame whose image is missing -> DataError
+    naming the frame, its ``file_path`` and where it looked.
+    """
+    from PIL import Image
+
+    data = load_json(path)
+    frames = data.get("frames")
+    if not isinstance(frames, list) or not frames:
+        what = "no 'frames' list" if not isinstance(frames, list) else "an empty 'frames' list"
+        raise DataError(
+            f"{path} has {what}: there are no images to train on. A nerfstudio capture lists one entry per image, "
+            "with file_path and transform_matrix (ns-process-data writes it)."
+        )
+    sizes: dict = {}
+    for index, frame in enumerate(frames):
+        if not isinstance(frame, dict) or "file_path" not in frame or "transform_matrix" not in frame:
+            raise DataError(f"{path}: frame {index} needs both 'file_path' and 'transform_matrix'; got {str(frame)[:80]}.")
+        _check_matrix(path, index, frame["transform_matrix"])
+        image = _image_path(path.parent, str(frame["file_path"]) + image_suffix)
+        if image is None:
+            raise DataError(
+                f"{path}: frame {index}'s image {frame['file_path']}{image_suffix} does not exist (looked in "
+                f"{path.parent}, and in images_2/4/8 beside it). Restore the file or remove the frame from the json."
+            )
+        try:
+            with Image.open(image) as im:
+                size = im.size
+        except OSError as err:
+            raise DataError(f"{path}: frame {index}'s image {image} cannot be read as an image ({err}).") from err
+        sizes.setdefault(size, image)
+    if len(sizes) > 1:
+        listed = ", ".join(f"{w}x{h} ({p.name})" for (w, h), p in list(sizes.items())[:3])
+        raise DataError(
+            f"{path}: its images have different sizes: {listed}. nerfstudio batches images of one size; resize them "
+            "to one size (e.g. re-run ns-process-data) or split the capture."
+        )
+    return len(frames)

@@ -1,0 +1,130 @@
+"""Bad captures fail at setup with an error naming the file or frame and the fix (one test per row of
+docs/bad_input.md), and good ones pass the checks unchanged."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from PIL import Image
+from test_data_layouts import make_blender, make_nerfstudio, train
+from test_end_to_end import flat
+
+from poro_nerfstudio.data import PoroAutoDataParserConfig
+from poro_nerfstudio.data_checks import DataError, check_transforms
+
+
+def edit(root: Path, change) -> Path:
+    """A nerfstudio capture whose transforms.json went through ``change(meta)``."""
+    data = make_nerfstudio(root)
+    path = data / "transforms.json"
+    meta = json.loads(path.read_text())
+    change(meta)
+    path.write_text(json.dumps(meta))
+    return data
+
+
+def parse(data: Path):
+    """What ns-train does first with --data: resolve the layout (which runs the checks)."""
+    return PoroAutoDataParserConfig(data=data).resolved()
+
+
+def test_good_captures_pass(tmp_path: Path):
+    assert check_transforms(make_nerfstudio(tmp_path / "ns") / "transforms.json") > 0
+    blender = make_blender(tmp_path / "b")
+    assert check_transforms(blender / "transforms_train.json", image_suffix=".png") > 0
+    assert type(parse(tmp_path / "ns")).__name__ == "NerfstudioDataParserConfig"
+
+
+def test_invalid_json_names_the_line(tmp_path: Path):
+    data = make_nerfstudio(tmp_path)
+    (data / "transforms.json").write_text('{"frames": [\n  {"file_path": "a.png",}\n]}')
+    with pytest.raises(DataError, match=r"transforms.json is not valid JSON: .* at line 2"):
+        parse(data)
+
+
+def test_not_an_object(tmp_path: Path):
+    data = make_nerfstudio(tmp_path)
+    (data / "transforms.json").write_text("[1, 2]")
+    with pytest.raises(DataError, match=r"expected a JSON object with a 'frames' list, got a list"):
+        parse(data)
+
+
+def test_no_frames(tmp_path: Path):
+    with pytest.raises(DataError, match=r"has no 'frames' list: there are no images to train on"):
+        parse(edit(tmp_path, lambda meta: meta.pop("frames")))
+
+
+def test_empty_frames(tmp_path: Path):
+    with pytest.raises(DataError, match=r"has an empty 'frames' list"):
+        parse(edit(tmp_path, lambda meta: meta.update(frames=[])))
+
+
+def test_frame_without_matrix(tmp_path: Path):
+    with pytest.raises(DataError, match=r"frame 2 needs both 'file_path' and 'transform_matrix'"):
+        parse(edit(tmp_path, lambda meta: meta["frames"][2].pop("transform_matrix")))
+
+
+@pytest.mark.parametrize("matrix", [[[1, 0, 0], [0, 1, 0], [0, 0, 1]], [[1, 0, 0, 0]] * 3 + [[0, 0, 0, "x"]],
+                                    [[float("nan"), 0, 0, 0]] * 4], ids=["3x3", "text", "nan"])
+def test_bad_matrix(tmp_path: Path, matrix):
+    with pytest.raises(DataError, match=r"frame 1 has a transform_matrix that is not a 4x4"):
+        parse(edit(tmp_path, lambda meta: meta["frames"][1].update(transform_matrix=matrix)))
+
+
+def test_missing_image_names_the_frame(tmp_path: Path):
+    data = make_nerfstudio(tmp_path)
+    (data / "images" / "frame_00003.png").unlink()
+    with pytest.raises(DataError, match=r"frame 3's image images/frame_00003.png does not exist"):
+        parse(data)
+
+
+def test_downscaled_copy_is_enough(tmp_path: Path):
+    data = make_nerfstudio(tmp_path)
+    (data / "images_2").mkdir()
+    (data / "images" / "frame_00003.png").rename(data / "images_2" / "frame_00003.png")
+    assert check_transforms(data / "transforms.json") > 0
+
+
+def test_unreadable_image(tmp_path: Path):
+    data = make_nerfstudio(tmp_path)
+    (data / "images" / "frame_00001.png").write_bytes(b"not a png")
+    with pytest.raises(DataError, match=r"frame 1's image .*frame_00001.png cannot be read as an image"):
+        parse(data)
+
+
+def test_mixed_image_sizes(tmp_path: Path):
+    data = make_nerfstudio(tmp_path)
+    Image.new("RGB", (7, 5)).save(data / "images" / "frame_00002.png")
+    with pytest.raises(DataError, match=r"its images have different sizes: .*7x5 \(frame_00002.png\)"):
+        parse(data)
+
+
+def test_blender_split_with_missing_image(tmp_path: Path):
+    data = make_blender(tmp_path)
+    (data / "test" / "r_1.png").unlink()
+    from poro_nerfstudio.data import PoroBlenderDataParserConfig
+
+    parser = PoroBlenderDataParserConfig(data=data).setup()
+    parser.get_dataparser_outputs("train")  # the train split is whole
+    with pytest.raises(DataError, match=r"transforms_test.json: frame 1's image ./test/r_1.png does not exist"):
+        parser.get_dataparser_outputs("test")
+
+
+def test_ns_train_on_an_empty_frames_list_fails_before_training(tmp_path: Path):
+    data = edit(tmp_path / "data", lambda meta: meta.update(frames=[]))
+    (tmp_path / "out").mkdir()
+    proc = train(data, tmp_path / "out")
+    assert proc.returncode != 0
+    assert "has an empty 'frames' list" in flat(proc.stdout + proc.stderr)
+    assert not list((tmp_path / "out").rglob("*.ckpt"))
+
+
+def test_blender_folder_without_a_split_json(tmp_path: Path):
+    data = make_blender(tmp_path)
+    (data / "transforms_val.json").unlink()
+    from poro_nerfstudio.data import PoroBlenderDataParserConfig
+
+    with pytest.raises(ValueError, match=r"has no transforms_val.json; a Blender-synthetic scene folder needs"):
+        PoroBlenderDataParserConfig(data=data).setup().get_dataparser_outputs("val")
