@@ -1,6 +1,6 @@
 """Ablation: poro-nerfacto's MSE loss against its maximum-likelihood (MLE) loss, at equal training time.
 
-Both losses train poro-nerfacto on each scene (default lego_200 and mic_200) through :mod:`harness`, with the same
+Both losses train poro-nerfacto on each scene (default lego_200 and mic_200) through :mod:`benchmarks.runs`, with the same
 time points, views and settings as the scoreboard's poro-nerfacto runs, so the two scripts share runs (a run done by
 one is skipped by the other). At the last time point both runs reached (equal training time) it compares, on the
 same 25 protocol views:
@@ -21,29 +21,35 @@ error bars, so small differences are not significant.
 
 Outputs under ``--out-dir`` (``benchmarks/results``), prefix ``ablation_mle`` (``ablation_mle_quick`` with
 ``--quick``): ``.csv`` (the harness's rows), ``_<scene>.png`` (test PSNR, training-batch PSNR and each run's training
-loss against training time) and ``.md`` (the header facts, the comparison and the curves' numbers).
+loss against training time) and ``.md`` (the header facts, the comparison and the curves' numbers), each naming the
+command that made it.
 
 Usage::
 
-    flock /tmp/poro_bench.lock .venv/bin/python benchmarks/ablation_mle.py --quick
-    flock /tmp/poro_bench.lock .venv/bin/python benchmarks/ablation_mle.py
+    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.ablation_mle --quick
+    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.ablation_mle
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-import harness  # noqa: E402
-from harness import fmt  # noqa: E402
+from benchmarks.cli import BENCHMARK_POINTS_S, add_common_arguments, quiet_warnings, run_study, specs_from_args
+from benchmarks.files import write_text
+from benchmarks.methods import PORO_METHODS
+from benchmarks.plots import plot_panels
+from benchmarks.reports import (
+    eval_view_names, fmt, group_rows, markdown_header, markdown_table, problems_markdown,
+    protocol_notes, rows_note,
+)  # fmt: skip
+from benchmarks.runs import RunSpec
+from benchmarks.sweep import Results
 
 DEFAULT_SCENES = ("lego_200", "mic_200")
-MSE, MLE = harness.PORO_METHODS
+MSE, MLE = PORO_METHODS
 METRICS: Tuple[Tuple[str, str, str, int], ...] = (
     ("psnr", "test PSNR (dB)", "higher", 2),
     ("ssim", "test SSIM", "higher", 4),
@@ -67,7 +73,7 @@ def compare_scene(
     rows: Sequence[Dict[str, Any]], scene: str
 ) -> Tuple[Optional[Tuple[Dict[str, Any], Dict[str, Any]]], List[List[str]], Dict[str, str]]:
     """(the two runs' rows at their last common point, the metric table's lines, winner by metric) for one scene."""
-    groups = harness.group_rows(rows)
+    groups = group_rows(rows)
     if (scene, MSE) not in groups or (scene, MLE) not in groups:
         return None, [], {}
     by_point = {m: {float(r["point"]): r for r in groups[(scene, m)]} for m in (MSE, MLE)}
@@ -87,26 +93,26 @@ def compare_scene(
 
 def curves_table(rows: Sequence[Dict[str, Any]], scene: str) -> str:
     """Test PSNR, training-batch PSNR and training loss of both runs at every point."""
-    groups = harness.group_rows(rows)
+    groups = group_rows(rows)
     body = []
     for m in (MSE, MLE):
         for r in groups.get((scene, m), []):
             body.append([m, f"{float(r['point']):g}", fmt(r["train_time_s"], 1), int(r["step"]), fmt(r["psnr"]),
                          fmt(r["train_psnr"]), f"{float(r['train_loss']):.4g}"])  # fmt: skip
-    return harness.markdown_table(
+    return markdown_table(
         ["loss", "point (s)", "train s", "step", "test PSNR", "train-batch PSNR", "train loss (its own)"], body
     )
 
 
-def write_report(results: harness.Results, specs: Sequence[harness.RunSpec], out_dir: Path, prefix: str,
+def write_report(results: Results, specs: Sequence[RunSpec], out_dir: Path, prefix: str,
                  facts: Dict[str, str]) -> List[Path]:  # fmt: skip
     """Write ``<prefix>.md`` and ``<prefix>_<scene>.png``; return the paths written."""
     rows = results.rows
-    written, groups = [], harness.group_rows(rows)
+    written, groups = [], group_rows(rows)
     scenes = list(dict.fromkeys(r["scene"] for r in rows))
-    md = [harness.markdown_header("Ablation: MSE vs MLE loss for poro-nerfacto, equal training time", facts,
-                                  harness.protocol_notes(specs))]  # fmt: skip
-    md.append(harness.problems_markdown(results))
+    md = [markdown_header("Ablation: MSE vs MLE loss for poro-nerfacto, equal training time", facts,
+                          protocol_notes(specs) + rows_note(rows))]  # fmt: skip
+    md.append(problems_markdown(results))
     tally: Dict[str, Dict[str, int]] = {key: {} for key, *_ in METRICS}
     for scene in scenes:
         pair, lines, wins = compare_scene(rows, scene)
@@ -116,11 +122,11 @@ def write_report(results: harness.Results, specs: Sequence[harness.RunSpec], out
             md.append("Both losses have no common time point on this scene.\n")
         else:
             a, b = pair
-            views = harness.eval_view_names(a)
+            views = eval_view_names(a)
             md.append(f"At the {float(a['point']):g} s point (training time: MSE {float(a['train_time_s']):.1f} s, "
                       f"step {int(a['step'])}; MLE {float(b['train_time_s']):.1f} s, step {int(b['step'])}), on "
                       f"{len(views)} views ({';'.join(views)}). Ties: equal at the precision shown.\n")  # fmt: skip
-            md.append(harness.markdown_table(["metric", "MSE", "MLE", "MLE - MSE", "better", "winner"], lines))
+            md.append(markdown_table(["metric", "MSE", "MLE", "MLE - MSE", "better", "winner"], lines))
             for key, w in wins.items():
                 tally[key][w] = tally[key].get(w, 0) + 1
         md.append("\nCurves:\n\n" + curves_table(rows, scene))
@@ -135,30 +141,27 @@ def write_report(results: harness.Results, specs: Sequence[harness.RunSpec], out
             for m in (MSE, MLE)
         ]  # fmt: skip
         path = out_dir / f"{prefix}_{scene}.png"
-        harness.plot_panels(path, f"{scene} ({resolution}): MSE vs MLE loss, poro-nerfacto\n"
-                                  f"{facts['machine']}; torch {facts['torch']}; commit {facts['commit']}", panels)
+        plot_panels(path, f"{scene} ({resolution}): MSE vs MLE loss, poro-nerfacto\n"
+                          f"{facts['machine']}; torch {facts['torch']}; commit {facts['commit']}", panels,
+                    command=facts["command"])
         written.append(path)
     summary = [[label, better, ", ".join(f"{w}: {n}" for w, n in sorted(tally[key].items())) or "-"]
                for key, label, better, _ in METRICS]  # fmt: skip
     md.insert(1, "\n## Which loss wins (scenes won, at equal training time)\n\n"
-              + harness.markdown_table(["metric", "better", "wins"], summary))  # fmt: skip
+              + markdown_table(["metric", "better", "wins"], summary))  # fmt: skip
     path = out_dir / f"{prefix}.md"
-    harness.write_text(path, "".join(md))
+    write_text(path, "".join(md))
     return written + [path]
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    harness.add_common_arguments(parser, default_points=harness.BENCHMARK_POINTS_S, methods_help=None)
+    add_common_arguments(parser, default_points=BENCHMARK_POINTS_S, methods_help=None)
     args = parser.parse_args(argv)
-    harness.quiet_warnings()
+    quiet_warnings()
     prefix = "ablation_mle_quick" if args.quick else "ablation_mle"
-    specs = harness.specs_from_args(args, harness.PORO_METHODS, DEFAULT_SCENES, {}, {})
-    facts = harness.machine_facts()
-    t0 = time.perf_counter()
-    results = harness.run_many(specs, args.runs_dir, args.out_dir / f"{prefix}.csv")
-    written = write_report(results, specs, args.out_dir, prefix, facts)
-    return harness.print_summary(results, [args.out_dir / f"{prefix}.csv", *written], time.perf_counter() - t0)
+    specs = specs_from_args(args, PORO_METHODS, DEFAULT_SCENES, {}, {})
+    return run_study(specs, args, prefix, write_report)
 
 
 if __name__ == "__main__":

@@ -18,34 +18,28 @@ against float64 (ours in float64, which the tests show equals nerfstudio's float
 A second table times the packed exclusive scan (segmented / float64 global / float32 global) and measures the
 float32 global scan's cancellation against the total number of samples.
 
-Run (timings must never overlap another benchmark):
+Run from the repo root (timings must never overlap another benchmark); the report is
+:mod:`benchmarks.compositing_report`'s:
 
-    flock /tmp/poro_bench.lock .venv/bin/python benchmarks/bench_compositing.py [--quick]
+    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.bench_compositing [--quick]
 """
 
 from __future__ import annotations
 
 import argparse
-import datetime
 import math
-import os
-import pathlib
-import platform
 import statistics
-import subprocess
-import sys
 import time
+from pathlib import Path
 
+import nerfacc
 import torch
 import torch.nn.functional as F
+from nerfstudio.cameras.rays import Frustums, RaySamples
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-import nerfacc  # noqa: E402
-from nerfstudio.cameras.rays import Frustums, RaySamples  # noqa: E402
-
-from poro_nerfstudio import compositing, scan, transmittance  # noqa: E402
+from benchmarks import compositing_report, provenance
+from benchmarks.files import write_text
+from poro_nerfstudio import compositing, scan, transmittance
 
 NUM_RAYS = 4096
 """Rays per batch: nerfacto's default train_num_rays_per_batch."""
@@ -252,236 +246,76 @@ def scan_rows(totals, repeats: int, warmup: int, generator):
 
 
 # ----------------------------------------------------------------------------------------------------------------
-# report
+# the run; the report is benchmarks.compositing_report's
 
 
-def git_commit() -> str:
-    try:
-        sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True)
-    except subprocess.CalledProcessError:
-        return "uncommitted (no commit yet)"
-    dirty = subprocess.run(
-        ["git", "status", "--porcelain", "poro_nerfstudio/scan.py", "poro_nerfstudio/transmittance.py",
-         "poro_nerfstudio/compositing.py", "benchmarks/bench_compositing.py"],
-        cwd=ROOT, capture_output=True, text=True,
-    ).stdout.strip()
-    return sha.stdout.strip() + (" + uncommitted changes" if dirty else "")
-
-
-def cpu_name() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
-
-
-def fmt_ms(ms) -> str:
-    median, q1, q3 = ms[:3]
-    return f"{median:.2f} ({q1:.2f}-{q3:.2f})"
-
-
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--quick", action="store_true", help="fewer repeats, smallest sizes (a smoke run: ~20 s)")
-    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (1: least sensitive to other load)")
-    parser.add_argument("--out", type=pathlib.Path, default=None,
-                        help="folder for compositing.md / .png (default: benchmarks/results; --quick: benchmarks/runs)")
-    args = parser.parse_args()
-    torch.set_num_threads(args.threads)
-    repeats, warmup = (5, 1) if args.quick else (25, 3)
-    sizes = [48] if args.quick else [48, 128, 512]
-    totals = [100_000] if args.quick else [100_000, 1_000_000]
-    long_shape = (16, 16384) if args.quick else (64, 16384)
-    generator = torch.Generator().manual_seed(0)
-    started = time.time()
-    load_before = os.getloadavg()
-
+def measure(quick: bool, repeats: int, warmup: int, generator):
+    """(sections, scans, sizes): every batched and packed comparison, and the scan's rows (see the module doc)."""
+    sizes = [48] if quick else [48, 128, 512]
+    totals = [100_000] if quick else [100_000, 1_000_000]
+    long_shape = (16, 16384) if quick else (64, 16384)
     sections = []  # (title, size label, rows)
     for kind in ("typical", "extreme"):
         for s in sizes:
-            sections.append((kind, f"batched {NUM_RAYS} x {s}", batched_rows(kind, (NUM_RAYS, s), repeats, warmup, generator)))
+            sections.append((kind, f"batched {NUM_RAYS} x {s}", batched_rows(kind, (NUM_RAYS, s), repeats, warmup,
+                                                                            generator)))  # fmt: skip
             print(sections[-1][:2], flush=True)
-    sections.append(("long", f"batched {long_shape[0]} x {long_shape[1]}", batched_rows("long", long_shape, repeats, warmup, generator)))
+    sections.append(("long", f"batched {long_shape[0]} x {long_shape[1]}",
+                     batched_rows("long", long_shape, repeats, warmup, generator)))  # fmt: skip
     print(sections[-1][:2], flush=True)
     for kind in ("typical", "extreme"):
         for total in totals:
             rows, n, longest = packed_rows(kind, total, repeats, warmup, generator)
             sections.append((kind, f"packed {n} (padded {NUM_RAYS} x {longest})", rows))
             print(sections[-1][:2], flush=True)
-    scan_totals = [10_000, 100_000] if args.quick else [10_000, 100_000, 1_000_000, 10_000_000]
+    scan_totals = [10_000, 100_000] if quick else [10_000, 100_000, 1_000_000, 10_000_000]
     scans = scan_rows(scan_totals, repeats, warmup, generator)
-    elapsed = time.time() - started
-    load_after = os.getloadavg()
+    size_note = (f"sizes: batched {NUM_RAYS} x {sizes} rays x samples, long rays {long_shape[0]} x {long_shape[1]}, "
+                 f"packed ~{totals} samples over {NUM_RAYS} rays")  # fmt: skip
+    return sections, scans, size_note
 
-    command = "flock /tmp/poro_bench.lock .venv/bin/python benchmarks/bench_compositing.py" + (" --quick" if args.quick else "")
-    lines = [
-        "# Compositing benchmark: log-space porosity vs cumprod, nerfstudio, nerfacc (CPU)",
-        "",
-        f"- commit: {git_commit()}",
-        f"- machine: {cpu_name()}, {os.cpu_count()} cores (shared with other jobs), torch threads = {args.threads}",
-        f"- load average (1 min) before / after: {load_before[0]:.2f} / {load_after[0]:.2f}",
-        f"- torch {torch.__version__}, nerfacc {nerfacc.__version__}, Python {platform.python_version()}",
-        "- dtype: float32 inputs and math (errors against float64)",
-        f"- sizes: batched {NUM_RAYS} x {sizes} rays x samples, long rays {long_shape[0]} x {long_shape[1]}, "
-        f"packed ~{totals} samples over {NUM_RAYS} rays",
-        f"- command: `{command}`",
-        f"- date: {datetime.datetime.now().astimezone().isoformat(timespec='seconds')}, run time {elapsed:.0f} s",
-        f"- timing: forward + backward (cotangent on the weights), median of {repeats} repeats after {warmup} warm-up, "
+
+def notes(size_note: str, repeats: int, warmup: int, elapsed: float):
+    """The report's lines under the facts: versions, sizes, run time, and what is timed and compared."""
+    return [
+        f"nerfacc: {nerfacc.__version__}",
+        "inputs: float32 inputs and math (errors against float64)",
+        size_note,
+        f"run time {elapsed:.0f} s",
+        f"timing: forward + backward (cotangent on the weights), median of {repeats} repeats after {warmup} warm-up, "
         "methods interleaved per repeat; (q1-q3) in brackets. Ratio = median over repeats of time / time of (3) in the "
         "same repeat (paired, so shared-machine load cancels); < 1 is faster.",
-        "- each method starts from its own field output made outside the timer: (1) logits, (2) and (4-alpha) "
+        "each method starts from its own field output made outside the timer: (1) logits, (2) and (4-alpha) "
         "rho = sigmoid(a), (3) and (4-density) sigma = softplus(a) / delta0. So (1) pays for softplus, the others not.",
-        "- packed: ours runs packed; (2)-(4) have no packed CPU form and run on the zero-padded batch [padded] "
+        "packed: ours runs packed; (2)-(4) have no packed CPU form and run on the zero-padded batch [padded] "
         "(their time includes the padding; errors are taken on the real samples).",
-        "- errors: max |w - w64| and max |C - C64|, C = sum w c + (1 - acc) white, random colours; max |w - w64| / w64 "
-        f"over w64 > {REL_FLOOR:g}. float64 truth = ours in float64 (equal to nerfstudio's float64 get_weights to 1e-14, "
-        "see tests/test_transmittance.py). Absolute errors near 1e-7 are 1-2 float32 ulps of values near 1 for every method; "
-        "on the extreme input the absolute errors of all methods are the float32 representation floor (e.g. the true "
-        "T = 1 - 6.6e-13 before an opaque sample rounds to 1), so only the relative column separates them there.",
-        "",
-        "## Speed and accuracy",
-        "",
-        "| input | size | method | ms fwd+bwd, median (q1-q3) | ratio vs (3) | max abs err w | max abs err C "
-        "| max rel err w |",
-        "|---|---|---|---|---|---|---|---|",
+        "errors: max |w - w64| and max |C - C64|, C = sum w c + (1 - acc) white, random colours; max |w - w64| / w64 "
+        f"over w64 > {REL_FLOOR:g}. float64 truth = ours in float64 (equal to nerfstudio's float64 get_weights to "
+        "1e-14, see tests/test_transmittance.py). Absolute errors near 1e-7 are 1-2 float32 ulps of values near 1 for "
+        "every method; on the extreme input the absolute errors of all methods are the float32 representation floor "
+        "(e.g. the true T = 1 - 6.6e-13 before an opaque sample rounds to 1), so only the relative column separates "
+        "them there.",
     ]
-    plot_data = []
-    for kind, size, rows in sections:
-        for r in rows:
-            ratio = r["ms"][3]
-            lines.append(
-                f"| {kind} | {size} | {r['method']} | {fmt_ms(r['ms'])} | {ratio:.2f} | {r['err_w']:.1e} | {r['err_c']:.1e} "
-                f"| {r['rel_w']:.1e} |"
-            )
-            plot_data.append((f"{kind}\n{size.split(' (')[0]}", r["method"], ratio))
-    lines += [
-        "",
-        "## Packed exclusive scan (`exclusive_cumsum_packed`): speed and precision against the total",
-        "",
-        "tau ~ U(0, 2) per sample, 4096 rays of random length; error = max |scan - scan64| / (|scan64| + 1), scan64 = "
-        "segmented scan of the same values in float64. Timed (fwd+bwd) up to 1e6 samples.",
-        "",
-        "| samples | method | ms fwd+bwd, median (q1-q3) | max rel err |",
-        "|---|---|---|---|",
-    ]
-    for r in scans:
-        ms = fmt_ms(r["ms"]) if r["ms"] else "not timed"
-        lines.append(f"| {r['total']} | {r['method']} | {ms} | {r['err']:.1e} |")
-    lines += ["", "## Verdict", ""] + verdict(sections, scans) + [""]
-    out = args.out or ROOT / "benchmarks" / ("runs" if args.quick else "results")
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "compositing.md").write_text("\n".join(lines))
-    plot(sections, scans, out / "compositing.png")
-    print("\n".join(lines))
 
 
-def verdict(sections, scans):
-    """Plain statements computed from the numbers above (no hand-written claims)."""
-    out = []
-    cumprod_vs_ns, ours_vs_ns, ours_d_vs_ns, extreme_abs_c, extreme_rel = [], [], [], [], []
-    for kind, size, rows in sections:
-        speed = {r["method"].split(" [")[0]: 1.0 / r["ms"][3] for r in rows}  # x the speed of (3), paired
-        errs = {r["method"].split(" [")[0]: (r["err_w"], r["err_c"], r["rel_w"]) for r in rows}
-        ours = next(k for k in speed if k.startswith("(1) ours") and "delta0" in k)
-        ours_d = next(k for k in speed if k.startswith("(1) ours") and "with deltas" in k)
-        cumprod_vs_ns.append((kind, size, speed["(2) literal cumprod(1 - rho)"]))
-        ours_vs_ns.append((kind, size, speed[ours]))
-        ours_d_vs_ns.append((kind, size, speed[ours_d]))
-        if kind == "extreme":
-            extreme_abs_c.append((kind, size, (errs[ours][1], min(e[1] for e in errs.values()))))
-            others = [e[2] for k, e in errs.items() if not k.startswith("(1)")]
-            extreme_rel.append((errs[ours][2], errs[ours_d][2], min(others)))
-        best = [min(e[i] for e in errs.values()) for i in range(3)]
-        ours_e = errs[ours]
-        out.append(
-            f"- {kind}, {size}: ours {speed[ours]:.2f}x the speed of nerfstudio get_weights "
-            f"({speed[ours_d]:.2f}x with deltas). Errors ours / best of all: abs w {ours_e[0]:.1e} / {best[0]:.1e}, "
-            f"abs C {ours_e[1]:.1e} / {best[1]:.1e}, rel w {ours_e[2]:.1e} / {best[2]:.1e}"
-        )
-    ours_fast = [f"{k} {s.split(' (')[0]}" for k, s, x in ours_vs_ns if 2.0 <= x]
-    out.append(
-        "- Ours (log space, delta = delta0) against (3): "
-        + ", ".join(f"{k} {s.split(' (')[0]}: {x:.2f}x" for k, s, x in ours_vs_ns)
-        + (f"; at least 2x at: {'; '.join(ours_fast)}." if ours_fast else "; below 2x everywhere.")
-        + " Slower than (3) anywhere: "
-        + (", ".join(f"{k} {s.split(' (')[0]} ({x:.2f}x)" for k, s, x in ours_vs_ns if x < 1.0) or "no")
-        + "; with deltas (the step-aware path the model uses): "
-        + (", ".join(f"{k} {s.split(' (')[0]} ({x:.2f}x)" for k, s, x in ours_d_vs_ns if x < 1.0) or "no")
-        + "."
-    )
-    holds = [f"{k}, {s}" for k, s, x in cumprod_vs_ns if 2.0 <= x]
-    out.append(
-        "- The proposal's \"2-3x faster\" (the cumprod of eq. 4 against the exp/cumsum of nerfstudio), here: "
-        + ", ".join(f"{k} {s.split(' (')[0]}: {x:.2f}x" for k, s, x in cumprod_vs_ns)
-        + (f". It holds (>= 2x) only at: {'; '.join(holds)}." if holds else ". It does not hold at any size measured here.")
-    )
-    extreme_c = [(k, s, e) for k, s, e in extreme_abs_c if e[0] > e[1]]
-    if extreme_c:
-        out.append(
-            "- Extreme inputs, absolute errors: every method sits on float32's representation floor (e.g. a ray with "
-            "seven a = -30 samples before an opaque one has T = 1 - 6.6e-13 there, stored as 1; the max abs weight error "
-            "is that, for all). Ours is not the smallest absolute composite error ("
-            + ", ".join(f"{s.split(' (')[0]}: {e[0]:.1e} vs {e[1]:.1e}" for k, s, e in extreme_c)
-            + "): its small weights are right (rho = 9.4e-14 at a = -30), so the rounded-up large weight leaves "
-            "acc = 1 + 6.6e-13, while 1 - exp(-sigma delta) methods flush those small weights to 0, which happens to "
-            "offset the same rounding. The relative weight error is where the methods differ: at most "
-            f"{max(r[0] for r in extreme_rel):.1e} for ours (sigmoid path) and {max(r[1] for r in extreme_rel):.1e} "
-            f"(expm1 path), at least {min(r[2] for r in extreme_rel):.1e} for every other method."
-        )
-    big = [r for r in scans if r["method"] == "float32_global"]
-    seg = [r for r in scans if r["method"] == "segmented"]
-    out.append(
-        "- Packed scan precision: float32 global scan error "
-        + ", ".join(f"{r['err']:.0e} at {r['total']:.0e}" for r in big)
-        + "; segmented "
-        + ", ".join(f"{r['err']:.0e}" for r in seg)
-        + " (independent of the total)."
-    )
-    return out
-
-
-def plot(sections, scans, path):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(15, 5.5), gridspec_kw=dict(width_ratios=[2.2, 1]))
-    groups = [k + "\n" + s.split(" (")[0].replace("batched ", "").replace("packed ", "packed\n") for k, s, _ in sections]
-    def key(method: str) -> str:  # packed and batched rows of one method share a bar colour and slot
-        return method.split(" [")[0].replace("ours packed", "ours")
-
-    methods = []
-    for _, _, rows in sections:
-        for r in rows:
-            if key(r["method"]) not in methods:
-                methods.append(key(r["method"]))
-    width = 0.8 / len(methods)
-    for i, m in enumerate(methods):
-        ratios = []
-        for _, _, rows in sections:
-            value = next((r["ms"][3] for r in rows if key(r["method"]) == m), float("nan"))
-            ratios.append(value)
-        ax.bar([g + (i - len(methods) / 2 + 0.5) * width for g in range(len(groups))], ratios, width, label=m)
-    ax.axhline(1.0, color="k", lw=0.8)
-    ax.set_xticks(range(len(groups)))
-    ax.set_xticklabels(groups, fontsize=7)
-    ax.set_ylabel("time fwd+bwd / time of (3) nerfstudio get_weights")
-    ax.set_title("fwd+bwd time / nerfstudio get_weights, paired median (lower is faster; packed: baselines padded)")
-    ax.set_ylim(0, 1.35)
-    ax.legend(fontsize=7, ncol=3, loc="upper center")
-    for m, style in (("segmented", "o-"), ("float64", "s--"), ("float32_global", "x-")):
-        pts = [(r["total"], max(r["err"], 1e-17)) for r in scans if r["method"] == m]
-        ax2.loglog(*zip(*pts), style, label=m)
-    ax2.set_xlabel("packed samples in the batch")
-    ax2.set_ylabel("max relative error of the exclusive scan")
-    ax2.set_title("Packed exclusive scan, float32: error vs batch size\n(segmented and float64 coincide)", fontsize=10)
-    ax2.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="fewer repeats, smallest sizes (a smoke run: ~20 s)")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (1: least sensitive to other load)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="folder for compositing.md / .png (default: benchmarks/results; --quick: benchmarks/runs)")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    facts = provenance.facts()  # after the thread count: the facts name it
+    repeats, warmup = (5, 1) if args.quick else (25, 3)
+    started = time.time()
+    sections, scans, size_note = measure(args.quick, repeats, warmup, torch.Generator().manual_seed(0))
+    text = compositing_report.markdown(provenance.finish(facts), notes(size_note, repeats, warmup,
+                                                                        time.time() - started), sections, scans)
+    out = args.out or provenance.REPO / "benchmarks" / ("runs" if args.quick else "results")
+    write_text(out / "compositing.md", text)
+    compositing_report.plot(sections, scans, out / "compositing.png", facts["command"])
+    print(text)
 
 
 if __name__ == "__main__":

@@ -10,29 +10,28 @@ everything the step allocates; the least of two processes is reported (one at 1e
 
 Run it under the shared lock (the machine is shared; timings of two benchmarks at once mean nothing):
 
-    flock /tmp/poro_bench.lock .venv/bin/python benchmarks/bench_encoding.py            # writes results/encoding.md
-    flock /tmp/poro_bench.lock .venv/bin/python benchmarks/bench_encoding.py --quick    # prints only
+    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.bench_encoding            # writes results/encoding.md
+    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.bench_encoding --quick    # prints only
 """
 
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
-import os
-import platform
 import statistics
 import subprocess
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Dict, List, Tuple
+from typing import Dict, List, Sequence, Tuple
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+import torch
 
-import torch  # noqa: E402
+from benchmarks import provenance
+from benchmarks.cli import DEFAULT_RESULTS_DIR
+from benchmarks.files import write_text
+from benchmarks.reports import markdown_header
 
 NERFACTO_LR = 1e-2  # nerfacto's field optimiser: Adam, lr 1e-2, eps 1e-15
 NERFACTO_EPS = 1e-15
@@ -138,80 +137,35 @@ def memory(impl: str, cfg: Config, n: int, tries: int = 2) -> float:
     """
     growth = []
     for _ in range(tries):
-        args = [sys.executable, __file__, "--child", impl, json.dumps(cfg.__dict__), str(n)]
-        out = subprocess.run(args, capture_output=True, text=True, check=True, cwd=ROOT)
+        args = [sys.executable, "-m", "benchmarks.bench_encoding", "--child", impl, json.dumps(cfg.__dict__), str(n)]
+        out = subprocess.run(args, capture_output=True, text=True, check=True, cwd=provenance.REPO)
         data = json.loads(out.stdout.strip().splitlines()[-1])
         growth.append((data["peak_kb"] - data["before_kb"]) / 1024)
     return min(growth)
 
 
-def header(command: str, load_before: Tuple[float, ...], repeats: int) -> List[str]:
-    try:
-        commit = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT, check=True
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--", "poro_nerfstudio/encoding.py", "benchmarks/bench_encoding.py"],
-            capture_output=True, text=True, cwd=ROOT, check=True,
-        ).stdout.strip()
-        if dirty:
-            commit += " + uncommitted encoding.py / bench_encoding.py (working tree)"
-    except subprocess.CalledProcessError:
-        commit = "none (no commit on this branch yet; uncommitted working tree)"
-    model = platform.processor() or "unknown"
-    try:
-        with open("/proc/cpuinfo") as f:
-            model = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    from importlib.metadata import version
+def header(facts: Dict[str, str], repeats: int) -> str:
+    """The report's title, facts and the timing protocol."""
+    return markdown_header("Hash-grid encoding: ours vs nerfstudio's torch HashEncoding (CPU)", facts, [
+        "inputs: float32 table and positions; points uniform in [0, 1]^3; cotangent standard normal",
+        f"timing: wall clock, median over {repeats} timed iterations after 1 warm-up (1e6 points: 1 timed; sweep:"
+        f" {max(2, repeats - 2)}); ours and nerfstudio's interleaved in one process. fwd+bwd = zero_grad + forward +"
+        " backward; +Adam = the same plus `Adam.step` (lr 1e-2, eps 1e-15, as nerfacto's fields). Speed-up ="
+        " nerfstudio's median / ours.",
+    ])  # fmt: skip
 
-    return [
-        "# Hash-grid encoding: ours vs nerfstudio's torch HashEncoding (CPU)",
-        "",
-        f"- commit: {commit}",
-        f"- machine: {model}, {os.cpu_count()} cores, torch threads {torch.get_num_threads()}"
-        f" (shared machine: load average {load_before[0]:.2f} before this run, {os.getloadavg()[0]:.2f} after)",
-        f"- torch {torch.__version__}, nerfstudio {version('nerfstudio')}, Python {platform.python_version()}",
-        "- dtype: float32 table and positions; points uniform in [0, 1]^3; cotangent standard normal",
-        f"- command: `{command}`",
-        f"- date: {datetime.datetime.now().isoformat(timespec='seconds')}",
-        f"- timing: wall clock, median over {repeats} timed iterations after 1 warm-up (1e6 points: 1 timed; sweep:"
-        f" {max(2, repeats - 2)}); ours and nerfstudio's interleaved in one process. fwd+bwd = zero_grad + forward +",
-        "  backward; +Adam = the same plus `Adam.step` (lr 1e-2, eps 1e-15, as nerfacto's fields). Speed-up =",
-        "  nerfstudio's median / ours.",
-        "",
-    ]
+
+def log(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
 
 
 def fmt_rate(pts: float) -> str:
     return f"{pts / 1e3:,.0f}k" if pts < 1e6 else f"{pts / 1e6:.2f}M"
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="nerfacto's config at 1e5 points, one sweep entry")
-    parser.add_argument("--repeats", type=int, default=5, help="timed iterations per encoder (1e6 points: 1)")
-    parser.add_argument("--no-memory", action="store_true", help="skip the subprocess memory measurements")
-    parser.add_argument("--out", type=Path, default=None, help="Markdown file (full run: results/encoding.md)")
-    parser.add_argument("--child", nargs=3, help=argparse.SUPPRESS)
-    args = parser.parse_args()
-    if args.child:
-        impl, cfg_json, n = args.child
-        child_memory(impl, Config(**json.loads(cfg_json)), int(n))
-        return
-
-    load_before = os.getloadavg()
-    started = time.perf_counter()
-    command = " ".join(["python", "benchmarks/bench_encoding.py", *sys.argv[1:]])
-    repeats = 3 if args.quick else args.repeats
-    counts = [100_000] if args.quick else [10_000, 100_000, 1_000_000]
-    sweep = SWEEP[:1] if args.quick else SWEEP
-    lines: List[str] = []
-
-    log: Callable[[str], None] = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
-
-    lines += [f"## nerfacto's settings ({NERFACTO.name}, min_res 16, 2 features/level)", ""]
+def nerfacto_section(counts: Sequence[int], repeats: int) -> List[str]:
+    """Ours against nerfstudio's at nerfacto's own settings, per point count."""
+    lines = [f"## nerfacto's settings ({NERFACTO.name}, min_res 16, 2 features/level)", ""]
     lines += [
         "| points | encoder | table rows | fwd+bwd ms | fwd+bwd points/s | +Adam ms | +Adam points/s |"
         " speed-up fwd+bwd | speed-up +Adam |",
@@ -229,9 +183,12 @@ def main() -> None:
                 f"| {n:,} | {impl} | {r['rows'][impl]:,} | {m['fb_ms']:.0f} | {fmt_rate(m['fb_pts'])} |"
                 f" {m['full_ms']:.0f} | {fmt_rate(m['full_pts'])} | {ratio[0]} | {ratio[1]} |"
             )
-    lines.append("")
+    return lines + [""]
 
-    lines += ["## Smaller CPU configurations, 100,000 points (min_res 16, 2 features/level)", ""]
+
+def sweep_section(sweep: Sequence[Config], repeats: int) -> List[str]:
+    """Ours against nerfstudio's on the smaller CPU configurations, 1e5 points."""
+    lines = ["## Smaller CPU configurations, 100,000 points (min_res 16, 2 features/level)", ""]
     lines += [
         "| config | table rows ours / nerfstudio | table MiB ours | ours fwd+bwd ms | nerfstudio fwd+bwd ms |"
         " speed-up fwd+bwd | ours +Adam ms | nerfstudio +Adam ms | speed-up +Adam | ours +Adam points/s |",
@@ -247,35 +204,56 @@ def main() -> None:
             f" {t['fb_ms']:.0f} | {t['fb_ms'] / o['fb_ms']:.1f}x | {o['full_ms']:.0f} | {t['full_ms']:.0f} |"
             f" {t['full_ms'] / o['full_ms']:.1f}x | {fmt_rate(o['full_pts'])} |"
         )
-    lines.append("")
+    return lines + [""]
 
+
+def memory_section(counts: Sequence[int], quick: bool) -> List[str]:
+    """Peak resident-set growth of one iteration, ours and nerfstudio's, in fresh processes."""
+    lines = [
+        "## Peak memory of one training iteration (resident-set growth, MiB; fresh subprocess each)",
+        "",
+        "High-water resident set (`VmHWM`, reset just before) minus the resident set before one fwd+bwd+Adam",
+        "iteration, least of two fresh processes (one at 1e6 points): the table gradient, Adam's two moments (both",
+        "allocated in this first step) and the autograd activations. The tables themselves exist before and are",
+        "not counted (float32: rows x 8 bytes, see above).",
+        "",
+        "| config | points | ours MiB | nerfstudio MiB |",
+        "|---|---:|---:|---:|",
+    ]
+    mem_cases = [(NERFACTO, n) for n in counts] + ([] if quick else [(Config(16, 17, 1024), 100_000)])
+    for cfg, n in mem_cases:
+        log(f"memory {cfg.name} {n}")
+        tries = 2 if n < 1_000_000 else 1
+        ours, theirs = memory("ours", cfg, n, tries), memory("nerfstudio", cfg, n, tries)
+        lines.append(f"| {cfg.name} | {n:,} | {ours:.0f} | {theirs:.0f} |")
+    return lines + [""]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="nerfacto's config at 1e5 points, one sweep entry")
+    parser.add_argument("--repeats", type=int, default=5, help="timed iterations per encoder (1e6 points: 1)")
+    parser.add_argument("--no-memory", action="store_true", help="skip the subprocess memory measurements")
+    parser.add_argument("--out", type=Path, default=None, help="Markdown file (full run: results/encoding.md)")
+    parser.add_argument("--child", nargs=3, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child:
+        impl, cfg_json, n = args.child
+        child_memory(impl, Config(**json.loads(cfg_json)), int(n))
+        return
+    facts = provenance.facts()
+    started = time.perf_counter()
+    repeats = 3 if args.quick else args.repeats
+    counts = [100_000] if args.quick else [10_000, 100_000, 1_000_000]
+    lines = nerfacto_section(counts, repeats) + sweep_section(SWEEP[:1] if args.quick else SWEEP, repeats)
     if not args.no_memory:
-        lines += [
-            "## Peak memory of one training iteration (resident-set growth, MiB; fresh subprocess each)",
-            "",
-            "High-water resident set (`VmHWM`, reset just before) minus the resident set before one fwd+bwd+Adam",
-            "iteration, least of two fresh processes (one at 1e6 points): the table gradient, Adam's two moments (both",
-            "allocated in this first step) and the autograd activations. The tables themselves exist before and are",
-            "not counted (float32: rows x 8 bytes, see above).",
-            "",
-            "| config | points | ours MiB | nerfstudio MiB |",
-            "|---|---:|---:|---:|",
-        ]
-        mem_cases = [(NERFACTO, n) for n in counts] + ([] if args.quick else [(Config(16, 17, 1024), 100_000)])
-        for cfg, n in mem_cases:
-            log(f"memory {cfg.name} {n}")
-            tries = 2 if n < 1_000_000 else 1
-            ours, theirs = memory("ours", cfg, n, tries), memory("nerfstudio", cfg, n, tries)
-            lines.append(f"| {cfg.name} | {n:,} | {ours:.0f} | {theirs:.0f} |")
-        lines.append("")
-
+        lines += memory_section(counts, args.quick)
     lines.append(f"(run time {time.perf_counter() - started:.0f} s)")
-    text = "\n".join(header(command, load_before, repeats) + lines)
+    text = header(provenance.finish(facts), repeats) + "\n" + "\n".join(lines)
     print(text)
-    out = args.out if args.out is not None else (None if args.quick else ROOT / "benchmarks/results/encoding.md")
+    out = args.out if args.out is not None else (None if args.quick else DEFAULT_RESULTS_DIR / "encoding.md")
     if out is not None:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(text)
+        write_text(out, text)
         log(f"wrote {out}")
 
 

@@ -13,14 +13,14 @@ optimiser), the backward pass with fixed random cotangents on every output.
   on points in ``[0, 1]^3``.
 
 Both at poro-nerfacto's defaults (16 levels, 2^17 rows per level, resolutions 16 to 1024, 2 features per level);
-the encoder at nerfacto's defaults is in ``bench_encoding.py``. Ours and nerfstudio's are interleaved repeat by repeat
+the encoder at nerfacto's defaults is in :mod:`benchmarks.bench_encoding`. Ours and nerfstudio's are interleaved repeat by repeat
 in one process after a warm-up; the table gives medians, samples per second and the speed-up (nerfstudio's median
 over ours). Speed only: the values agree by construction of the tests (``tests/test_encoding.py``), not here.
 
 Usage::
 
-    flock /tmp/poro_bench.lock .venv/bin/python benchmarks/bench_field.py      # writes results/field.md
-    flock /tmp/poro_bench.lock .venv/bin/python benchmarks/bench_field.py --quick --out /tmp/field.md
+    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.bench_field      # writes results/field.md
+    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.bench_field --quick --out /tmp/field.md
 """
 
 from __future__ import annotations
@@ -32,12 +32,12 @@ import time
 from pathlib import Path
 from typing import Callable, Dict, List, Tuple
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+import torch
 
-import torch  # noqa: E402
-
-import bench_encoding  # noqa: E402
-import harness  # noqa: E402
+from benchmarks import bench_encoding, provenance
+from benchmarks.cli import DEFAULT_RESULTS_DIR, quiet_warnings
+from benchmarks.files import write_text
+from benchmarks.reports import markdown_header, markdown_table
 
 BOX = 1.5  # the Blender scene box, [-1.5, 1.5]^3
 LR, EPS = 1e-2, 1e-15  # nerfacto's field optimiser: Adam, lr 1e-2, eps 1e-15
@@ -120,11 +120,11 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="1e4 points only, 1 repeat")
     parser.add_argument("--repeats", type=int, default=5, help="timed iterations per implementation (1e6: 1)")
-    parser.add_argument("--out", type=Path, default=harness.DEFAULT_RESULTS_DIR / "field.md")
+    parser.add_argument("--out", type=Path, default=DEFAULT_RESULTS_DIR / "field.md")
     args = parser.parse_args()
-    harness.quiet_warnings()
+    quiet_warnings()
     cfg = poro_defaults()
-    facts = harness.machine_facts()
+    facts = provenance.facts()
     sizes = SIZES[:1] if args.quick else SIZES
     body = []
     enc_cfg = bench_encoding.Config(cfg["num_levels"], cfg["log2_hashmap_size"], cfg["max_res"], cfg["min_res"],
@@ -143,16 +143,17 @@ def main() -> int:
                 body.append([what, f"{n:,}", impl, f"{t[impl] * 1e3:.0f}", f"{n / t[impl] / 1e3:,.0f}k", speedup,
                              repeats])  # fmt: skip
     sizes_note = ", ".join(f"{k}={v}" for k, v in cfg.items())
-    md = harness.markdown_header(
-        "Whole field and encoder at poro-nerfacto's defaults: ours vs nerfstudio's torch path (CPU)", facts,
+    md = markdown_header(
+        "Whole field and encoder at poro-nerfacto's defaults: ours vs nerfstudio's torch path (CPU)",
+        provenance.finish(facts),
         [f"poro-nerfacto defaults: {sizes_note}", "timing: one fwd+bwd+Adam iteration, median of the timed repeats "
          "after one warm-up, ours and nerfstudio's interleaved; speed-up = nerfstudio's median / ours",
          "field: PoroField (both heads on every sample) vs NerfactoField(implementation='torch') of the same sizes, "
          "no appearance embedding; encoder: HashGridEncoding vs nerfstudio's torch HashEncoding"],
     )  # fmt: skip
-    md += harness.markdown_table(["what", "samples", "implementation", "fwd+bwd+Adam ms", "samples/s", "speed-up",
-                                  "timed repeats"], body)  # fmt: skip
-    harness.write_text(args.out, md)
+    md += markdown_table(["what", "samples", "implementation", "fwd+bwd+Adam ms", "samples/s", "speed-up",
+                          "timed repeats"], body)  # fmt: skip
+    write_text(args.out, md)
     print(f"wrote {args.out}")
     return 0
 

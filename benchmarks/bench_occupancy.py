@@ -1,15 +1,13 @@
 """Benchmark: poro_nerfstudio.marching.march_rays on CPU, coarse-block pass vs flat candidates vs a torch DDA.
 
-Run (from the repo root):  python benchmarks/bench_occupancy.py 4 8 16
+Run (from the repo root, under the lock):  flock /tmp/poro_bench.lock python -m benchmarks.bench_occupancy 4 8 16
+(the coarse-block factors F to compare; default 8). It prints its Markdown tables; it writes no file.
 Scene: box [-1.5, 1.5]^3, grid 128^3 x 1 level, delta0 = diagonal / 512, 4096 rays from cameras on a sphere of
 radius 4 looking at the centre (40 deg field of view), jittered. Medians of REPEATS runs after one warm-up.
 """
 import copy
-import datetime
 import math
-import platform
 import statistics
-import subprocess
 import sys
 import time
 
@@ -19,6 +17,9 @@ import poro_nerfstudio.marching as marching
 import poro_nerfstudio.occupancy as occ
 from poro_nerfstudio.geometry import ray_aabb_intersect
 from poro_nerfstudio.marching import auto_block_steps, march_rays
+
+from benchmarks import provenance
+from benchmarks.reports import markdown_header
 
 REPEATS = 9
 NUM_RAYS = 4096
@@ -156,11 +157,9 @@ def main():
     offsets = torch.rand(NUM_RAYS, generator=gen)
     steps = march_rays(rays_o, rays_d, t_min, t_max, delta0, None, offsets)[0].numel()
     grids = make_grids()
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip() or "none (no commits)"
-    print(f"# march_rays benchmark\n\ncommit {commit}; {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads; "
-          f"torch {torch.__version__}; float32; {NUM_RAYS} rays, grid {RES}^3 x 1, delta0 = {delta0:.5f} "
-          f"(diag/512), {steps} lattice steps in the box ({steps / NUM_RAYS:.0f}/ray); median of {REPEATS}; "
-          f"{datetime.date.today()}; `{' '.join(sys.argv)}`\n")
+    print(markdown_header("march_rays benchmark", provenance.facts(), [
+        f"sizes: {NUM_RAYS} rays, grid {RES}^3 x 1, delta0 = {delta0:.5f} (diag/512), {steps} lattice steps in the "
+        f"box ({steps / NUM_RAYS:.0f}/ray); median of {REPEATS}"]))  # fmt: skip
     factors = [int(f) for f in (sys.argv[1:] or ["8"])]
     header = ("| grid | occupied | samples | no grid | flat | " + " | ".join(f"blocks F={f}" for f in factors)
               + " | DDA |")

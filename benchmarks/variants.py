@@ -1,4 +1,4 @@
-"""Variants: poro-nerfacto with one setting changed at a time, trained side by side through :mod:`harness`.
+"""Variants: poro-nerfacto with one setting changed at a time, trained side by side through :mod:`benchmarks.runs`.
 
 Each *study* is a list of variants (a label and config overrides) of ``poro-nerfacto-mse`` on its scenes, trained to
 the same points and evaluated on the same protocol views (every 8th test view, white background):
@@ -24,15 +24,16 @@ defaults (16 levels, 2^17 rows per level, finest resolution 1024, MLP widths 64)
 ``widths``, at equal training time on lego_200 and mic_200 to 600 s: the field study's best change (MLP widths 32)
 against 64, both pinned by overrides so that the study does not change meaning when a default does.
 
-Outputs under ``--out-dir`` (``benchmarks/results``), prefix = the study's name (``field_sizes`` for ``field``): ``.csv`` (the harness's rows plus
-``variant``), ``.md`` (header facts; a quality table and a speed table) and ``_<scene>.png`` (test PSNR against
-training time and against iterations, one line per variant).
+Outputs under ``--out-dir`` (``benchmarks/results``), prefix = the study's name (``field_sizes`` for ``field``), each
+naming the command that made it: ``.csv`` (the harness's rows, the variant label in ``notes``), ``.md`` (header
+facts; a quality table and a speed table) and ``_<scene>.png`` (test PSNR against training time and against
+iterations, one line per variant).
 
 Usage::
 
-    flock /tmp/poro_bench.lock .venv/bin/python benchmarks/variants.py skipping
-    flock /tmp/poro_bench.lock .venv/bin/python benchmarks/variants.py field
-    ... variants.py field --scenes mic_200 --points 60,120     # other scenes or budgets
+    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.variants skipping
+    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.variants field
+    ... -m benchmarks.variants field --scenes mic_200 --points 60,120     # other scenes or budgets
 """
 
 from __future__ import annotations
@@ -44,10 +45,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-import harness  # noqa: E402
-from harness import fmt  # noqa: E402
+from benchmarks import provenance
+from benchmarks.cli import DEFAULT_DATA_ROOT, DEFAULT_RESULTS_DIR, DEFAULT_RUNS_DIR, parse_points, quiet_warnings
+from benchmarks.files import write_csv, write_text
+from benchmarks.plots import plot_panels
+from benchmarks.reports import (
+    fmt, markdown_header, markdown_table, print_summary, problems_markdown, protocol_notes, rows_note,
+)  # fmt: skip
+from benchmarks.runs import RunSpec
+from benchmarks.scenes import resolve_scene
+from benchmarks.sweep import Results, run_many
 
 METHOD = "poro-nerfacto-mse"
 M = "pipeline.model."
@@ -134,20 +141,19 @@ STUDIES: Dict[str, Study] = {
 }
 
 
-def specs_for(study: Study, args: argparse.Namespace) -> List[Tuple[str, harness.RunSpec]]:
+def specs_for(study: Study, args: argparse.Namespace) -> List[Tuple[str, RunSpec]]:
     """(label, RunSpec) per scene and variant, scene by scene."""
     rays = args.rays_per_batch if args.rays_per_batch is not None else study.rays_per_batch
     return [
-        (label, harness.RunSpec(scene=harness.resolve_scene(scene, args.data_root), method=METHOD,
-                                points=harness.parse_points(args.points), unit=study.unit,
-                                eval_views=args.eval_views or study.eval_views, rays_per_batch=rays, seed=args.seed,
-                                device=args.device, overrides=overrides))
+        (label, RunSpec(scene=resolve_scene(scene, args.data_root), method=METHOD, points=parse_points(args.points),
+                        unit=study.unit, eval_views=args.eval_views or study.eval_views, rays_per_batch=rays,
+                        seed=args.seed, device=args.device, overrides=overrides))
         for scene in args.scenes
         for label, overrides in study.variants
     ]  # fmt: skip
 
 
-def labelled_rows(results: harness.Results, labelled: Sequence[Tuple[str, harness.RunSpec]]) -> List[Dict[str, Any]]:
+def labelled_rows(results: Results, labelled: Sequence[Tuple[str, RunSpec]]) -> List[Dict[str, Any]]:
     label_of = {spec.run_id: label for label, spec in labelled}
     rows = []
     for r in results.rows:
@@ -172,14 +178,14 @@ def quality_and_speed(rows: Sequence[Dict[str, Any]], labels: Sequence[str]) -> 
             speed.append([label, f"{float(r['point']):g}", fmt(r["train_rays_per_s"], 0),
                           fmt(r["render_s_per_view"], 2), fmt(r["marched_samples_per_ray"], 1),
                           fmt(r["samples_per_ray"], 1), fmt(r.get("useful_samples_per_ray"), 2), fmt(useful, 3)])
-    q = harness.markdown_table(["variant", "point", "step", "train s", "PSNR", "PSNR - first", "SSIM",
-                                "silhouette err", "floater mass"], quality)  # fmt: skip
-    s = harness.markdown_table(["variant", "point", "train rays/s (since previous point)", "render s/view",
-                                "marched/ray", "evaluated/ray", "useful/ray (w > 1e-4)", "useful fraction"], speed)
+    q = markdown_table(["variant", "point", "step", "train s", "PSNR", "PSNR - first", "SSIM", "silhouette err",
+                        "floater mass"], quality)  # fmt: skip
+    s = markdown_table(["variant", "point", "train rays/s (since previous point)", "render s/view", "marched/ray",
+                        "evaluated/ray", "useful/ray (w > 1e-4)", "useful fraction"], speed)  # fmt: skip
     return q, s
 
 
-def write_report(name: str, study: Study, labelled, rows, results: harness.Results, out_dir: Path,
+def write_report(name: str, study: Study, labelled, rows, results: Results, out_dir: Path,
                  facts: Dict[str, str]) -> List[Path]:  # fmt: skip
     """``<name>.md`` with a quality and a speed table per scene, and ``<name>_<scene>.png`` per scene."""
     labels = list(dict.fromkeys(label for label, _ in labelled))
@@ -187,10 +193,10 @@ def write_report(name: str, study: Study, labelled, rows, results: harness.Resul
     first = [spec for label, spec in labelled if label == labels[0]]
     settings = "; ".join(f"{label}: " + (", ".join(f"{k.removeprefix(M)}={v}" for k, v in spec.overrides) or "defaults")
                          for label, spec in labelled[: len(labels)])  # fmt: skip
-    notes = harness.protocol_notes(first[:1]) + [f"variants: {settings}"]
-    md = [harness.markdown_header(f"Variants of poro-nerfacto: {name} study on {', '.join(scenes)}", facts, notes)]
+    notes = protocol_notes(first[:1]) + [f"variants: {settings}"] + rows_note(rows)
+    md = [markdown_header(f"Variants of poro-nerfacto: {name} study on {', '.join(scenes)}", facts, notes)]
     md.append(f"\n{study.question}\n")
-    md.append(harness.problems_markdown(results))
+    md.append(problems_markdown(results))
     written = []
     for scene in scenes:
         scene_rows = [r for r in rows if r["scene"] == scene]
@@ -202,14 +208,14 @@ def write_report(name: str, study: Study, labelled, rows, results: harness.Resul
         series = lambda key: {label: [(float(r[key]), r["psnr"]) for r in scene_rows if r["variant"] == label]  # noqa: E731
                               for label in labels}  # fmt: skip
         png = out_dir / f"{name}_{scene}.png"
-        harness.plot_panels(png, f"{name} study on {scene}: test PSNR\n{facts['machine']}; torch {facts['torch']}; "
-                                 f"commit {facts['commit']}",
-                            [{"title": "against training time", "ylabel": "PSNR (dB)", "series": series("train_time_s")},
-                             {"title": "against iterations", "ylabel": "PSNR (dB)", "series": series("step"),
-                              "xlabel": "iterations"}])  # fmt: skip
+        plot_panels(png, f"{name} study on {scene}: test PSNR\n{facts['machine']}; torch {facts['torch']}; "
+                         f"commit {facts['commit']}",
+                    [{"title": "against training time", "ylabel": "PSNR (dB)", "series": series("train_time_s")},
+                     {"title": "against iterations", "ylabel": "PSNR (dB)", "series": series("step"),
+                      "xlabel": "iterations"}], command=facts["command"])  # fmt: skip
         written.append(png)
     path = out_dir / f"{name}.md"
-    harness.write_text(path, "".join(md))
+    write_text(path, "".join(md))
     return [path, *written]
 
 
@@ -219,28 +225,28 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--scenes", nargs="+", default=None,
                         help="scene names under --data-root, or folders (default: the study's)")
     parser.add_argument("--points", default=None, help="comma-separated points (default: the study's)")
-    parser.add_argument("--data-root", type=Path, default=harness.DEFAULT_DATA_ROOT)
+    parser.add_argument("--data-root", type=Path, default=DEFAULT_DATA_ROOT)
     parser.add_argument("--eval-views", type=int, default=None, help="protocol views (default: the study's)")
     parser.add_argument("--rays-per-batch", type=int, default=None)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--seed", type=int, default=42)
-    parser.add_argument("--runs-dir", type=Path, default=harness.DEFAULT_RUNS_DIR)
-    parser.add_argument("--out-dir", type=Path, default=harness.DEFAULT_RESULTS_DIR)
+    parser.add_argument("--runs-dir", type=Path, default=DEFAULT_RUNS_DIR)
+    parser.add_argument("--out-dir", type=Path, default=DEFAULT_RESULTS_DIR)
     args = parser.parse_args(argv)
     study = STUDIES[args.study]
     args.scenes = args.scenes or list(study.scenes)
     args.points = args.points or study.points
-    harness.quiet_warnings()
+    quiet_warnings()
     labelled = specs_for(study, args)
-    facts = harness.machine_facts()
+    facts = provenance.facts()
     t0 = time.perf_counter()
     prefix = study.prefix or args.study
     csv_path = args.out_dir / f"{prefix}.csv"
-    results = harness.run_many([spec for _, spec in labelled], args.runs_dir, csv_path)
+    results = run_many([spec for _, spec in labelled], args.runs_dir, csv_path, command=facts["command"])
     rows = labelled_rows(results, labelled)
-    harness.write_csv(csv_path, rows)  # the variant label is not a harness column: the CSV has it in "notes"
-    written = write_report(prefix, study, labelled, rows, results, args.out_dir, facts)
-    return harness.print_summary(results, [csv_path, *written], time.perf_counter() - t0)
+    write_csv(csv_path, rows, facts["command"])  # the variant label is not a harness column: it goes in "notes"
+    written = write_report(prefix, study, labelled, rows, results, args.out_dir, provenance.finish(facts))
+    return print_summary(results, [csv_path, *written], time.perf_counter() - t0)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,20 @@
+"""Benchmarks of poro-nerfacto: scripts, not tests. Run each from the repo root as a module, under the shared lock::
+
+    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.scoreboard --quick
+
+Study scripts (each writes its report, with the command that made it, under ``benchmarks/results``):
+
+- ``scoreboard``: poro-nerfacto against stock nerfacto at equal wall-clock training time;
+- ``ablation_mle``: poro-nerfacto's MSE loss against its MLE loss;
+- ``variants``: poro-nerfacto with one setting changed at a time (``skipping``, ``warmup``, ``field``, ``widths``);
+- ``bench_compositing``, ``bench_encoding``, ``bench_field``, ``bench_occupancy``, ``bench_host_memory``: the
+  speed of one component against nerfstudio's (or nerfacc's) own;
+- ``harness``: the harness alone (rows only).
+
+What they share: ``provenance`` (commit, machine, load, software, date, command: every report's header), ``runs``
+(RunSpec, one run, state.json resume), ``sweep`` (many runs, one CSV), ``methods`` (the TrainerConfigs, the LPIPS
+stub), ``scenes`` (the protocol's views), ``evaluation``, ``reports`` and ``plots``, ``files`` (atomic writes,
+the CSV), ``cli`` (the shared flags).
+
+Importing the package imports nothing else.
+"""
