@@ -3,7 +3,7 @@
 The harness runs in-process for poro-nerfacto only, a handful of iterations on the bundled 100x100 mic scene, with
 2 evaluation views. No timing is asserted: the harness measures time, the test checks only what it writes.
 Also two worked examples of the report arithmetic (the scoreboard's crossing time, the ablation's winner), the
-refusal of a run state of an older layout, and the command line a study records.
+refusal of a run state of an older layout, and the command every committed result file names.
 """
 
 from __future__ import annotations
@@ -225,3 +225,27 @@ def test_command_line_names_the_module_run_with_python_m(monkeypatch: pytest.Mon
     monkeypatch.setitem(sys.modules, "__main__", types.SimpleNamespace(__spec__=None))  # a script run by its path
     assert provenance.command_line(["tools/x.py", "--quick"]) == f"{python} tools/x.py --quick"
 
+
+def test_every_committed_result_names_the_command_that_made_it():
+    # Reports in their header line, CSVs in a leading comment, figures in a PNG text chunk, JSON in a key; every
+    # command is a `python -m benchmarks.<script>` line (the scripts are a package, run from the repo root).
+    from PIL import Image
+
+    results = REPO / "benchmarks" / "results"
+    commands = {}
+    for path in sorted(results.iterdir()):
+        if path.suffix == ".md":
+            commands[path.name] = next((line for line in path.read_text().splitlines()
+                                        if line.startswith("- command: `")), None)  # fmt: skip
+        elif path.suffix == ".csv":
+            commands[path.name] = path.read_text().splitlines()[0]
+            assert read_csv(path), f"{path.name} reads back as no rows"
+        elif path.suffix == ".png":
+            commands[path.name] = Image.open(path).text.get("Command")
+        elif path.suffix == ".json":
+            commands[path.name] = json.loads(path.read_text()).get("command")
+        else:
+            raise AssertionError(f"{path.name}: a result file of a kind this test does not know")
+    missing = sorted(name for name, command in commands.items() if not command or "-m benchmarks." not in command)
+    assert missing == [], f"result files without a `python -m benchmarks.<script>` command: {missing}"
+    assert len(commands) >= 40  # every committed result was looked at
