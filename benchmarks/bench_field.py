@@ -45,7 +45,7 @@ SIZES = (10_000, 100_000, 1_000_000)
 
 
 def poro_defaults() -> Dict[str, int]:
-    from poro_nerfstudio.model import PoroNerfactoModelConfig
+    from poro_nerfstudio.model_config import PoroNerfactoModelConfig
 
     c = PoroNerfactoModelConfig()
     return dict(num_levels=c.num_levels, log2_hashmap_size=c.log2_hashmap_size, min_res=c.min_res, max_res=c.max_res,

@@ -15,7 +15,7 @@ from nerfstudio.plugins.types import MethodSpecification
 
 from poro_nerfstudio.data import PoroAutoDataParserConfig
 from poro_nerfstudio.datamanager import PoroDataManagerConfig
-from poro_nerfstudio.model import PoroNerfactoModelConfig
+from poro_nerfstudio.model_config import PoroNerfactoModelConfig
 from poro_nerfstudio.trainer import PoroTrainerConfig
 
 MAX_ITERATIONS = 6000

@@ -71,7 +71,7 @@ def test_model_applies_it_only_when_asked(monkeypatch: pytest.MonkeyPatch, flag:
     from nerfstudio.data.scene_box import SceneBox
 
     from poro_nerfstudio import host_memory
-    from poro_nerfstudio.model import PoroNerfactoModelConfig
+    from poro_nerfstudio.model_config import PoroNerfactoModelConfig
 
     calls = []
     monkeypatch.setattr(host_memory, "retain_freed_memory", lambda: calls.append(1) or True)

@@ -18,7 +18,7 @@ from nerfstudio.cameras.rays import RayBundle
 from nerfstudio.data.scene_box import SceneBox
 
 from poro_nerfstudio.scene import SCENE_BOUNDED_KEY, SCENE_NEAR_KEY, SCENE_REGION_KEY, SCENE_SPREAD_KEY, SURROUND_SPREAD
-from poro_nerfstudio.model import PoroNerfactoModelConfig
+from poro_nerfstudio.model_config import PoroNerfactoModelConfig
 
 BOX = 1.5  # the Blender scene box, [-1.5, 1.5]^3
 DELTA0 = 2 * BOX * math.sqrt(3) / 512  # the model's default delta0 on that box: 0.0101
