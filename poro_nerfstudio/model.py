@@ -8,7 +8,8 @@ One training step, for a batch of rays:
    ``max_samples_per_ray`` keeps one per run of consecutive samples, with the run's length (``thin_samples``);
 3. early termination: a no-grad pass of the rho head finds where each ray's transmittance falls below
    ``early_stop_eps``; the samples after that are dropped before anything is differentiated;
-4. the rho head (with grad) gives the logits ``a`` of the survivors, and the colour head runs on the survivors only;
+4. in training, the rho head (with grad) gives the logits ``a`` of the survivors (in rendering, the no-grad pass's own
+   outputs are kept), and the colour head runs on the survivors only;
 5. the porosity renderer (:mod:`poro_nerfstudio.transmittance`, :mod:`poro_nerfstudio.compositing`) composites them in log space;
 6. the loss is MSE on the composite or the MLE loss over termination events (:mod:`poro_nerfstudio.losses`).
 """
@@ -37,7 +38,7 @@ from poro_nerfstudio.geometry import ray_aabb_intersect
 from poro_nerfstudio.marching import march_rays
 from poro_nerfstudio.model_config import PoroNerfactoModelConfig
 from poro_nerfstudio.occupancy import OccupancyGrid
-from poro_nerfstudio.sample_selection import select_samples, thin_samples
+from poro_nerfstudio.sample_selection import select_and_evaluate, select_samples, thin_samples
 from poro_nerfstudio.transmittance import weights_from_logits_packed
 
 DEFAULT_NEAR_PLANE = 0.05  # world units: the floor of the near plane, nerfacto's value
@@ -225,16 +226,21 @@ class PoroNerfactoModel(Model):
                 rep, deltas, t_starts, t_ends = thinned
                 ray_indices, t_mids = ray_indices[rep], t_mids[rep]
             positions = rays_o[ray_indices] + rays_d[ray_indices] * t_mids[:, None]
-        # A no-grad pass of the rho head, in rounds, finds where each ray terminates (sample_selection); only the
-        # survivors are evaluated again, with autograd in training (the backward pass is the expensive part).
-        keep = select_samples(
-            self.field.logits, positions, ray_indices, num_rays, deltas, self.delta0,
-            early_stop_eps=self.config.early_stop_eps, min_weight=self.min_weight,
-        )
+        # A no-grad pass of the rho head, in rounds, finds where each ray terminates (sample_selection). With
+        # autograd (training) the survivors are evaluated again, differentiably; without (rendering) the pass's own
+        # outputs for them are the field's outputs, so they are kept rather than recomputed.
+        selection = dict(early_stop_eps=self.config.early_stop_eps, min_weight=self.min_weight)
+        if torch.is_grad_enabled():
+            keep = select_samples(self.field.logits, positions, ray_indices, num_rays, deltas, self.delta0, **selection)
+        else:
+            keep, logits, geo_features = select_and_evaluate(
+                self.field.logits_and_features, positions, ray_indices, num_rays, deltas, self.delta0, **selection
+            )
         ray_indices, deltas, t_mids, positions, t_starts, t_ends = self._select(
             keep, ray_indices, deltas, t_mids, positions, t_starts, t_ends
         )
-        logits, geo_features = self.field.logits_and_features(positions)
+        if torch.is_grad_enabled():
+            logits, geo_features = self.field.logits_and_features(positions)
         weights, transmittance = weights_from_logits_packed(
             logits, ray_indices, num_rays, deltas=deltas, delta0=self.delta0
         )

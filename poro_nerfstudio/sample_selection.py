@@ -40,6 +40,7 @@ from torch import Tensor
 from poro_nerfstudio.transmittance import tau_from_logits, weights_from_logits_packed
 
 LogitsFn = Callable[[Float[Tensor, "n 3"]], Float[Tensor, "n"]]
+FieldFn = Callable[[Float[Tensor, "n 3"]], tuple[Float[Tensor, "n"], Float[Tensor, "n f"]]]
 Thinned = tuple[Int[Tensor, "m"], Float[Tensor, "m"], Float[Tensor, "m"], Float[Tensor, "m"]]
 
 
@@ -148,13 +149,63 @@ def select_samples(
 
     Example: a ray of 1,000 samples whose first 10 are opaque terminates in round 0 (32 evaluations, not 1,000).
     """
+    if positions.shape[0] == 0 or (early_stop_eps <= 0 and min_weight <= 0):
+        return None
+    fn = lambda x: (logits_fn(x), None)  # noqa: E731
+    keep, _, _ = _select_in_rounds(
+        fn, positions, ray_indices, num_rays, deltas, delta0, early_stop_eps, min_weight, first_round
+    )
+    return keep
+
+
+@torch.no_grad()
+def select_and_evaluate(
+    field_fn: FieldFn,
+    positions: Float[Tensor, "total_samples 3"],
+    ray_indices: Int[Tensor, "total_samples"],
+    num_rays: int,
+    deltas: Float[Tensor, "total_samples"],
+    delta0: float,
+    early_stop_eps: float = 1e-4,
+    min_weight: float = 0.0,
+    first_round: int = 32,
+) -> tuple[Bool[Tensor, "total_samples"], Float[Tensor, "kept"], Float[Tensor, "kept features"]]:
+    """:func:`select_samples` for rendering: also returns the kept samples' logits and features from the same pass.
+
+    Without gradients (rendering) the field's output at a kept sample is the one the selection pass already
+    computed, so evaluating the kept samples again (as training must, with autograd) only repeats work: on horns'
+    test views the selection pass evaluates ~37 samples per ray and keeps ~19, so reusing its outputs removes a third
+    of the field evaluations of a render.
+
+    Args:
+        field_fn: positions [m, 3] -> (logits [m], features [m, F]) (the field's ``logits_and_features``).
+        the rest: as for :func:`select_samples`.
+
+    Returns:
+        ``(keep, logits, features)``: the mask over all samples (every sample kept when there is no criterion) and the
+        outputs of the kept ones, in packed order (``logits[i]`` belongs to ``positions[keep][i]``).
+    """
     total = positions.shape[0]
     if total == 0 or (early_stop_eps <= 0 and min_weight <= 0):
-        return None
+        logits, features = field_fn(positions)
+        return torch.ones(total, dtype=torch.bool, device=positions.device), logits.reshape(-1), features
+    keep, logits, features = _select_in_rounds(
+        field_fn, positions, ray_indices, num_rays, deltas, delta0, early_stop_eps, min_weight, first_round
+    )
+    kept = torch.nonzero(keep)[:, 0]
+    return keep, logits.index_select(0, kept), features.index_select(0, kept)
+
+
+def _select_in_rounds(fn, positions, ray_indices, num_rays, deltas, delta0, early_stop_eps, min_weight, first_round):
+    """The rounds of the module docstring. ``fn`` maps positions to ``(logits, features or None)``; returns the
+    mask, every sample's logit (meaningful where evaluated) and, when ``fn`` gives features, every sample's
+    features (likewise)."""
+    total = positions.shape[0]
     counts = torch.bincount(ray_indices, minlength=num_rays)
     rank = torch.arange(total, device=positions.device) - (torch.cumsum(counts, 0) - counts).index_select(0, ray_indices)
     stop_tau = -math.log(early_stop_eps) if early_stop_eps > 0 else math.inf
     logits = torch.empty(total, dtype=positions.dtype, device=positions.device)
+    features: Optional[Tensor] = None
     evaluated = torch.zeros(total, dtype=torch.bool, device=positions.device)
     tau_sum = torch.zeros(num_rays, dtype=positions.dtype, device=positions.device)
     alive = counts > 0
@@ -163,8 +214,13 @@ def select_samples(
         chosen = torch.nonzero((rank >= lo) & (rank < lo + size) & alive.index_select(0, ray_indices))[:, 0]
         if chosen.numel() == 0:
             break
-        a = logits_fn(positions.index_select(0, chosen)).reshape(-1).to(logits.dtype)
+        a, f = fn(positions.index_select(0, chosen))
+        a = a.reshape(-1).to(logits.dtype)
         logits[chosen] = a
+        if f is not None:
+            if features is None:
+                features = f.new_empty((total, f.shape[-1]))
+            features[chosen] = f
         evaluated[chosen] = True
         tau_sum.index_add_(0, ray_indices.index_select(0, chosen), tau_from_logits(a, deltas.index_select(0, chosen), delta0))
         lo += size
@@ -177,7 +233,7 @@ def select_samples(
         logits.index_select(0, idx), ray_indices.index_select(0, idx), num_rays, deltas.index_select(0, idx), delta0,
         early_stop_eps, min_weight,
     )
-    return keep
+    return keep, logits, features
 
 
 @torch.no_grad()

@@ -270,3 +270,32 @@ def test_bad_config_values_fail_when_the_config_is_built(kwargs, message):
     """Before any data is read or any step is taken: the config's own checks, each naming the flag."""
     with pytest.raises(ValueError, match=message):
         PoroNerfactoModelConfig(**kwargs)
+
+
+@pytest.mark.parametrize("min_weight", [0.0, 1e-3])
+def test_rendering_reuses_the_selection_pass_and_gives_the_two_pass_image(min_weight):
+    """Without autograd get_outputs keeps the selection pass's field outputs instead of evaluating the kept samples
+    again; the image must be the one the two-pass path (taken whenever autograd is on) gives, pixel for pixel."""
+    field = BallField(sharpness=50.0)
+    model = make_model(field, min_weight=min_weight, max_samples_per_ray=24)
+    fill_grid(model)
+    calls = {"points": 0}
+    original = field.logits_and_features
+
+    def counting(positions):
+        calls["points"] += positions.shape[0]
+        return original(positions)
+
+    field.logits_and_features = counting
+    rays = camera_rays(40)
+    model.eval()
+    with torch.no_grad():
+        reused = model.get_outputs(rays)
+    reused_calls, calls["points"] = calls["points"], 0
+    with torch.enable_grad():
+        two_pass = model.get_outputs(rays)
+    kept = int(two_pass["samples_per_ray"].sum())
+    assert kept > 0 and torch.equal(reused["samples_per_ray"], two_pass["samples_per_ray"].detach())
+    assert calls["points"] - reused_calls == kept, "the no-grad path must skip exactly the second evaluation"
+    for key in ("rgb", "accumulation", "depth"):
+        torch.testing.assert_close(reused[key], two_pass[key].detach(), rtol=0, atol=1e-6)

@@ -9,6 +9,7 @@ from poro_nerfstudio.transmittance import weights_from_logits_packed
 from poro_nerfstudio.sample_selection import (
     reference_select_samples,
     reference_thin_samples,
+    select_and_evaluate,
     select_samples,
     thin_samples,
 )
@@ -130,3 +131,29 @@ def test_no_thinning_under_budget():
     ray_indices, t_starts, t_ends, num_rays = packed_intervals(1, max_len=30)
     assert thin_samples(ray_indices, t_starts, t_ends, num_rays, 48) is None
     assert thin_samples(ray_indices, t_starts, t_ends, num_rays, 0) is None
+
+
+@pytest.mark.parametrize("seed", range(3))
+@pytest.mark.parametrize("early_stop_eps, min_weight", [(1e-4, 0.0), (1e-4, 1e-3), (0.0, 0.0)])
+def test_select_and_evaluate_returns_the_field_at_the_kept_samples(seed, early_stop_eps, min_weight):
+    """The rendering path keeps the selection pass's outputs: they must be the field's outputs at the kept samples
+    (evaluated afresh, one pass), in packed order, and the mask must be select_samples' mask."""
+    positions, ray_indices, num_rays, deltas = packed_rays(seed)
+    logits_fn, _ = field(3.0, seed)
+    g = torch.Generator().manual_seed(100 + seed)
+    proj = torch.randn(3, 5, generator=g)
+
+    def field_fn(x):  # features that differ per point, so a misplaced row is visible
+        return logits_fn(x), torch.cos(x @ proj)
+
+    keep, logits, features = select_and_evaluate(
+        field_fn, positions, ray_indices, num_rays, deltas, 0.01, early_stop_eps, min_weight
+    )
+    mask = select_samples(logits_fn, positions, ray_indices, num_rays, deltas, 0.01, early_stop_eps, min_weight)
+    if mask is None:
+        mask = torch.ones(positions.shape[0], dtype=torch.bool)
+    assert torch.equal(keep, mask)
+    fresh_logits, fresh_features = field_fn(positions[keep])
+    assert logits.shape == fresh_logits.shape and features.shape == fresh_features.shape
+    torch.testing.assert_close(logits, fresh_logits, rtol=0, atol=1e-6)
+    torch.testing.assert_close(features, fresh_features, rtol=0, atol=1e-6)
