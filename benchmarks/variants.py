@@ -18,6 +18,9 @@ uniform                ``skip_empty_space = False, early_stop_eps = 0``: every `
 pinned). Before the field has carved out empty space the grid is dense, every step marches ~140 samples per ray, and
 with nerfacc's period the grid's next update is 16 steps away.
 
+``real`` (issue #16), at equal training time on the real captures: one setting at a time around the
+defaults, for test PSNR on every test image.
+
 ``field`` (issue #4), at equal **training time**: the hash grid's and the MLPs' sizes, one at a time around the
 defaults (16 levels, 2^17 rows per level, finest resolution 1024, MLP widths 64).
 
@@ -128,6 +131,23 @@ STUDIES: Dict[str, Study] = {
         question="The field study's most promising change, at the scoreboard's budget and on a second scene: MLP widths "
         "32 against 64, everything else at the defaults. The widths-32 run on lego_200 is the field study's, extended.",
     ),
+    "real": Study(
+        variants=(
+            ("defaults", ()),
+            ("grid update every 8 steps", ((M + "occ_update_every", 8),)),
+            ("max_res 512", ((M + "max_res", 512),)),
+            ("distortion loss 0.002", ((M + "distortion_loss_mult", 0.002),)),
+            ("table 2^19", ((M + "log2_hashmap_size", 19),)),
+        ),
+        scenes=("dtu_scan65",),
+        points="300",
+        unit="s",
+        rays_per_batch=None,
+        eval_views=8,  # every test image of both real captures (dtu_scan65 has 7)
+        question="On the real captures, which one setting, changed from the defaults, raises test PSNR at a fixed "
+        "training time: more steps (a grid update every 8 steps instead of 4), a coarser finest hash resolution "
+        "(less capacity to paint single views), nerfacto's distortion loss (fewer floaters), or a larger hash table?",
+    ),
     "field": Study(
         variants=FIELD_VARIANTS,
         scenes=("lego_200",),
@@ -151,6 +171,15 @@ def specs_for(study: Study, args: argparse.Namespace) -> List[Tuple[str, RunSpec
         for scene in args.scenes
         for label, overrides in study.variants
     ]  # fmt: skip
+
+
+def _trained(runs_dir: Path, spec: RunSpec) -> bool:
+    """Whether ``spec``'s run has every point already (so reporting it trains nothing)."""
+    from benchmarks.runs import read_state
+
+    state = read_state(Path(runs_dir) / spec.run_id)
+    done = {float(r["point"]) for r in (state or {}).get("rows", [])}
+    return state is not None and all(float(p) in done for p in spec.points)
 
 
 def labelled_rows(results: Results, labelled: Sequence[Tuple[str, RunSpec]]) -> List[Dict[str, Any]]:
@@ -230,6 +259,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--rays-per-batch", type=int, default=None)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--seed", type=int, default=42)
+    parser.add_argument("--only", nargs="+", type=int, default=None, metavar="N",
+                        help="train only these variants (0 = the first); the others are reported if already trained. "
+                        "Lets a long study run a variant at a time, between other jobs")
     parser.add_argument("--runs-dir", type=Path, default=DEFAULT_RUNS_DIR)
     parser.add_argument("--out-dir", type=Path, default=DEFAULT_RESULTS_DIR)
     args = parser.parse_args(argv)
@@ -238,6 +270,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args.points = args.points or study.points
     quiet_warnings()
     labelled = specs_for(study, args)
+    if args.only is not None:
+        wanted = {study.variants[i][0] for i in args.only}
+        labelled = [(label, spec) for label, spec in labelled
+                    if label in wanted or _trained(args.runs_dir, spec)]
     facts = provenance.facts()
     t0 = time.perf_counter()
     prefix = study.prefix or args.study
