@@ -13,6 +13,7 @@ import time
 
 import torch
 
+import poro_nerfstudio.coarse_table as coarse_table
 import poro_nerfstudio.marching as marching
 import poro_nerfstudio.occupancy as occ
 from poro_nerfstudio.geometry import ray_aabb_intersect
@@ -135,8 +136,8 @@ def time_interleaved(fns, repeats):
 
 
 def set_coarse_factor(f):
-    """COARSE_FACTOR is read by the grid's coarse table (occupancy) and by auto_block_steps (marching): set both."""
-    occ.COARSE_FACTOR = f
+    """COARSE_FACTOR is read by the coarse table (coarse_table) and by auto_block_steps (marching): set both."""
+    coarse_table.COARSE_FACTOR = f
     marching.COARSE_FACTOR = f
 
 
@@ -221,7 +222,7 @@ def update_table():
     g = occ.OccupancyGrid(box, resolution=RES, levels=1)
     calls = []
     rho = lambda x: calls.append(x.shape[0]) or (x.norm(dim=-1) < 0.5).float()  # noqa: E731
-    fns = [lambda: g.update(0, rho), lambda: g.update(1000, rho), lambda: g._build_coarse_table()]
+    fns = [lambda: g.update(0, rho), lambda: g.update(1000, rho), lambda: coarse_table.build_coarse_table(g.binaries, g.resolution)]
     res, _ = time_interleaved(fns, 5)
     calls.clear(); g.update(0, rho); warm = sum(calls)
     calls.clear(); g.update(1000, rho); after = sum(calls)

@@ -138,6 +138,9 @@ STUDIES: Dict[str, Study] = {
             ("max_res 512", ((M + "max_res", 512),)),
             ("distortion loss 0.002", ((M + "distortion_loss_mult", 0.002),)),
             ("table 2^19", ((M + "log2_hashmap_size", 19),)),
+            ("near plane 0.83", ((M + "near_plane", 0.83),)),  # dtu_scan65: the nearest camera to the focus point
+            # less the margin-1 cube's half-size (the default is its distance to the cube, 0.585)
+            ("4096 rays per batch", (("pipeline.datamanager.train_num_rays_per_batch", 4096),)),
         ),
         scenes=("dtu_scan65",),
         points="300",

@@ -32,10 +32,8 @@ nerfacto's settings; ``benchmarks/bench_encoding.py`` has the end-to-end numbers
 - The forward gather is one ``embedding_bag`` per level group (fused gather and weighted sum; ~2.5x over a
   complex ``index_select`` plus a weighted sum, transposes included); the CPU backward adds two float32 features as one complex64 (a 1-D ``index_add_`` is a
   tight loop, the 2-D one dispatches an add per row: ~2.5x).
-- Tried and dropped: ``torch.compile`` (no gain on the index arithmetic, a slower fused gather, ~25 s to compile),
-  chunking the points (no gain), splitting the backward's ``index_add_`` over two threads by level (one quiet
-  run 1.7x faster on the scatter, no gain in the others on the loaded shared 2-core machine; not worth a thread
-  pool here).
+
+What was tried and dropped is in ``docs/performance_notes.md``.
 """
 
 from __future__ import annotations

@@ -26,6 +26,7 @@ from jaxtyping import Float, Int
 from torch import Tensor
 
 from poro_nerfstudio.geometry import ray_aabb_intersect
+from poro_nerfstudio.lattice import Lattice
 from poro_nerfstudio.occupancy import COARSE_FACTOR, OccupancyGrid, reference_occupied_point
 
 FLAT_BLOCK_STEPS = 32
@@ -35,65 +36,6 @@ block of padding, ~6% of a 277-step ray at 32, while wider blocks save little pe
 MAX_BLOCK_STEPS = 256
 """Cap on the lattice steps in one coarse block: a kept block costs this many fine candidates, so a coarse pass that
 keeps few blocks must not pay for huge ones (only reached when ``delta0`` is tiny next to a coarse cell)."""
-
-
-class _Lattice:
-    """Per-ray lattice ``t_k``, in closed form (no accumulated rounding, so any ``k`` is computed directly).
-
-    .. math::
-
-        t_0 = t_{\\min} + \\text{offset} \\cdot \\delta_0, \\qquad
-        t_{k+1} = t_k + \\max(\\delta_0,\\ c\\, t_k)
-
-    With ``c = 0`` this is ``t_k = t_0 + k \\delta_0``. With ``c > 0`` the step is ``delta0`` while
-    ``t_k <= delta0 / c`` and grows geometrically after: with ``K`` the first index past ``delta0 / c``,
-    ``t_k = t_0 + k \\delta_0`` for ``k <= K`` and ``t_k = t_K (1 + c)^{k - K}`` beyond.
-    """
-
-    def __init__(self, t0: Tensor, delta0: float, cone_angle: float) -> None:
-        self.t0 = t0
-        self.delta0 = delta0
-        self.cone_angle = cone_angle
-        if cone_angle > 0:
-            t_switch = delta0 / cone_angle
-            t0_64 = t0.to(torch.float64)
-            k_switch = torch.floor((t_switch - t0_64) / delta0) + 1
-            self.k_switch = torch.where(t0_64 > t_switch, 0.0, k_switch).clamp(max=2.0**62).long()
-            self.t_switch = t0 + self.k_switch.to(t0.dtype) * delta0
-            self.log_growth = math.log1p(cone_angle)
-
-    def gather(self, ray: Int[Tensor, "m"]) -> Tuple[Tensor, ...]:
-        """The lattice parameters of the rays ``ray``, for :meth:`at`."""
-        t0 = self.t0.index_select(0, ray)
-        if self.cone_angle == 0:
-            return (t0,)
-        return t0, self.k_switch.index_select(0, ray).to(t0.dtype), self.t_switch.index_select(0, ray)
-
-    def at(self, params: Tuple[Tensor, ...], k: Tensor) -> Tensor:
-        """``t_k`` for gathered rays ``params`` and step indices ``k`` (integers held in the rays' float dtype;
-        exact below 2^24 steps in float32). Broadcasts, and is monotone in ``k``."""
-        t0 = params[0]
-        linear = t0 + k * self.delta0
-        if self.cone_angle == 0:
-            return linear
-        _, k_switch, t_switch = params
-        geometric = t_switch * torch.exp((k - k_switch).clamp(min=0) * self.log_growth)
-        return torch.where(k < k_switch, linear, geometric)
-
-    def count_below(self, t: Float[Tensor, "num_rays"]) -> Int[Tensor, "num_rays"]:
-        """Approximately how many steps have midpoints ``< t`` (within one step; float64, per ray)."""
-        t = t.to(torch.float64)
-        t0 = self.t0.to(torch.float64)
-        linear = torch.ceil((t - t0) / self.delta0 - 0.5).clamp(min=0)
-        if self.cone_angle == 0:
-            return linear.clamp(max=2.0**62).long()
-        k_switch = self.k_switch.to(torch.float64)
-        t_switch = self.t_switch.to(torch.float64)
-        # Geometric step j has midpoint t_K (1+c)^j (1 + c/2).
-        ratio = (t / (t_switch * (1 + self.cone_angle / 2))).clamp(min=1e-300)
-        geometric = k_switch + torch.ceil(torch.log(ratio) / self.log_growth).clamp(min=0)
-        count = torch.where(linear < k_switch, linear, geometric)
-        return count.clamp(max=2.0**62).long()
 
 
 def _is_positive_int(value) -> bool:
@@ -181,7 +123,7 @@ def auto_block_steps(grid: OccupancyGrid, delta0: float, cone_angle: float) -> i
 
 
 def _step_range(
-    rays_o: Tensor, rays_d: Tensor, t_min: Tensor, t_max: Tensor, valid: Tensor, lattice: _Lattice,
+    rays_o: Tensor, rays_d: Tensor, t_min: Tensor, t_max: Tensor, valid: Tensor, lattice: Lattice,
     grid: Optional[OccupancyGrid],
 ) -> Tuple[Int[Tensor, "num_rays"], Int[Tensor, "num_rays"]]:
     """Per ray, a range of lattice steps ``[k_lo, k_hi)`` holding every step whose midpoint lies in ``[t_min, t_max)``
@@ -226,7 +168,7 @@ def march_rays(
     """March each ray on the ``delta0`` lattice between ``t_min`` and ``t_max``, keeping the samples whose midpoints
     lie in occupied cells; packed, sorted by ray, ``t`` increasing within a ray.
 
-    The lattice (:class:`_Lattice`) and the rule for each step ``[t_k, t_{k+1})``:
+    The lattice (:class:`Lattice`) and the rule for each step ``[t_k, t_{k+1})``:
 
     .. math::
 
@@ -248,11 +190,8 @@ def march_rays(
     diagonal) against :meth:`OccupancyGrid.coarse_table` and drops the blocks that cannot hold an occupied midpoint.
     Only the kept blocks are laid out as [blocks, block_steps] steps and looked up cell by cell. The coarse pass is
     conservative on the float values (:meth:`OccupancyGrid.segments_may_be_occupied_xyz`), so it never changes the
-    output; ``coarse=False`` turns it off (every step in the box is a candidate). Measured (float32, 2 shared CPU
-    cores, 4096 rays of ~277 steps, 128^3 grid, medians): 7 ms for an empty grid, 9-19 ms for 2-5 % occupied,
-    57 ms all occupied; 17-29 ms to lay out the dense steps with no grid at all; 34-66 ms with ``coarse=False``;
-    a vectorised 3D-DDA over cells (a prototype) 111-226 ms, its ~340 sequential cell crossings costing more than
-    the steps it skips. Memory is bounded: blocks and steps are
+    output; ``coarse=False`` turns it off (every step in the box is a candidate); measured costs are in
+    ``docs/performance_notes.md``. Memory is bounded: blocks and steps are
     processed ``max_samples_per_chunk`` at a time, long rays split across chunks; only the output grows with the
     number of samples.
 
@@ -292,7 +231,7 @@ def march_rays(
         return _empty(t_min)
 
     valid = t_max > t_min
-    lattice = _Lattice(torch.where(valid, t_min, 0.0) + offsets * delta0, delta0, cone_angle)
+    lattice = Lattice(torch.where(valid, t_min, 0.0) + offsets * delta0, delta0, cone_angle)
     k_lo, k_hi = _step_range(rays_o, rays_d, t_min, t_max, valid, lattice, grid)
 
     if grid is not None:
@@ -330,7 +269,7 @@ def march_rays(
 class _Rays:
     """The rays, per axis and contiguous, with their ``t_max`` and lattice."""
 
-    def __init__(self, rays_o: Tensor, rays_d: Tensor, t_max: Tensor, lattice: _Lattice) -> None:
+    def __init__(self, rays_o: Tensor, rays_d: Tensor, t_max: Tensor, lattice: Lattice) -> None:
         self.o = [rays_o[:, i].contiguous() for i in range(3)]
         self.d = [rays_d[:, i].contiguous() for i in range(3)]
         self.t_max = t_max

@@ -8,7 +8,8 @@ empty when its running max is below a threshold.
 
 Contract with the marcher (:mod:`poro_nerfstudio.marching`): :meth:`OccupancyGrid.occupied_xyz` says whether points
 fall in occupied cells, and :meth:`OccupancyGrid.segments_may_be_occupied_xyz` is a conservative test over whole
-segments of a ray (False only where no point of the segment is occupied), backed by :meth:`OccupancyGrid.coarse_table`.
+segments of a ray (False only where no point of the segment is occupied), backed by :meth:`OccupancyGrid.coarse_table`
+(built by :mod:`poro_nerfstudio.coarse_table`).
 Both take points as three per-axis tensors. :func:`reference_occupied` is the slow per-point twin of the lookup.
 
 Everything here is device-agnostic torch (CPU or CUDA tensors) and runs without gradients.
@@ -23,19 +24,10 @@ import torch
 from jaxtyping import Bool, Float, Int
 from torch import Tensor, nn
 
+from poro_nerfstudio.coarse_table import COARSE_FACTOR, build_coarse_table, padded_coarse_index
 from poro_nerfstudio.geometry import cells_seen_by_cameras, enlarge_aabb
 
-COARSE_FACTOR = 8
-"""Fine cells per coarse cell along each axis, for the marcher's coarse pass. A power of two, so that the coarse
-index of a point, ``floor(fine / 8)``, is computed without rounding and always agrees with its fine index. 8 turns a
-128^3 level into 16^3 coarse cells, one block of ~18 steps of a 512-steps-per-diagonal lattice; on 4096 rays it beat
-4 and 16 on sparse grids (4 pays for more blocks, 16 keeps too many steps near surfaces)."""
-
-_INNER_MAP_EPS = 1e-3
-"""Slack, in coarse cells of the outer level, when an inner level's occupied coarse cells are marked in the outer
-level's coarse table: keeps the table conservative against float rounding of cell corners (rounding is ~1e-7 of
-a cell in float32; being conservative costs nothing but a few extra fine candidates)."""
-
+__all__ = ["COARSE_FACTOR", "OccupancyGrid", "reference_occupied", "reference_occupied_point"]
 
 def _is_positive_int(value) -> bool:
     return isinstance(value, int) and not isinstance(value, bool) and value >= 1
@@ -224,45 +216,9 @@ class OccupancyGrid(nn.Module):
         cache = self._coarse_cache
         if cache is not None and version >= 0 and cache[0] is binaries and cache[1] == version:
             return cache[2]
-        table = self._build_coarse_table()
+        table = build_coarse_table(self.binaries, self.resolution)
         self._coarse_cache = (binaries, version, table) if version >= 0 else None
         return table
-
-    def _build_coarse_table(self) -> Bool[Tensor, "levels rc1 rc1 rc1"]:
-        res, fac, levels = self.resolution, COARSE_FACTOR, self.levels
-        rc = -(-res // fac)
-        device = self.binaries.device
-        padded = torch.zeros(levels, rc + 2, rc + 2, rc + 2, dtype=torch.bool, device=device)
-        # Fine cells of level l that lie inside level l-1's box, shrunk by one cell against rounding: a point there
-        # always uses the inner level, so they do not count for level l.
-        lo_in, hi_in = (res + 3) // 4 + 1, (3 * res) // 4 - 1
-        for lvl in range(levels):
-            fine = self.binaries[lvl]
-            if lvl > 0 and hi_in > lo_in:
-                fine = fine.clone()
-                fine[lo_in:hi_in, lo_in:hi_in, lo_in:hi_in] = False
-            if rc * fac != res:  # pad with empty cells up to whole coarse cells
-                whole = torch.zeros(rc * fac, rc * fac, rc * fac, dtype=torch.bool, device=device)
-                whole[:res, :res, :res] = fine
-                fine = whole
-            coarse = fine.reshape(rc, fac, rc, fac, rc, fac).any(dim=5).any(dim=3).any(dim=1)
-            padded[lvl, 1:-1, 1:-1, 1:-1] = coarse
-            if lvl > 0:
-                inner = torch.nonzero(padded[lvl - 1, 1:-1, 1:-1, 1:-1]).to(torch.float64)
-                if inner.shape[0] > 0:
-                    # Inner coarse cell i spans [i, i+1] * fac / res in inner unit coords; outer = inner / 2 + 1/4.
-                    to_outer = lambda u: (u * (fac / res) / 2 + 0.25) * (res / fac)  # noqa: E731
-                    lo = torch.floor(to_outer(inner) - _INNER_MAP_EPS).long().clamp(0, rc - 1) + 1
-                    hi = torch.floor(to_outer(inner + 1) + _INNER_MAP_EPS).long().clamp(0, rc - 1) + 1
-                    for cx in (lo[:, 0], hi[:, 0]):
-                        for cy in (lo[:, 1], hi[:, 1]):
-                            for cz in (lo[:, 2], hi[:, 2]):
-                                padded[lvl, cx, cy, cz] = True
-        p = padded
-        return (
-            p[:, :-1, :-1, :-1] | p[:, 1:, :-1, :-1] | p[:, :-1, 1:, :-1] | p[:, :-1, :-1, 1:]
-            | p[:, 1:, 1:, :-1] | p[:, 1:, :-1, 1:] | p[:, :-1, 1:, 1:] | p[:, 1:, 1:, 1:]
-        )
 
     def segments_may_be_occupied_xyz(
         self, start: Tuple[Tensor, Tensor, Tensor], end: Tuple[Tensor, Tensor, Tensor]
@@ -284,20 +240,14 @@ class OccupancyGrid(nn.Module):
         level = None if la is None else torch.maximum(la, lb)
         table = self.coarse_table()
         side = table.shape[-1]  # coarse cells per side + 1: the padded ring, less one for the 2x2x2 window
-        ia = [self._padded_coarse_index(f, side - 1) for f in self._fine_coords(ca, level)]
-        ib = [self._padded_coarse_index(f, side - 1) for f in self._fine_coords(cb, level)]
+        ia = [padded_coarse_index(f, side - 1) for f in self._fine_coords(ca, level)]
+        ib = [padded_coarse_index(f, side - 1) for f in self._fine_coords(cb, level)]
         wide = ((ia[0] - ib[0]).abs() > 1) | ((ia[1] - ib[1]).abs() > 1) | ((ia[2] - ib[2]).abs() > 1)
         lo = [torch.minimum(u, v).clamp_(max=side - 1) for u, v in zip(ia, ib)]
         flat = (lo[0] * side + lo[1]) * side + lo[2]
         if level is not None:
             flat += level * side**3
         return wide | table.reshape(-1).index_select(0, flat.reshape(-1)).reshape(flat.shape)
-
-    @staticmethod
-    def _padded_coarse_index(fine: Tensor, rc: int) -> Tensor:
-        """``floor(fine / F)`` clamped to the padded ring ``[-1, rc]``, plus one (dividing by ``2^n`` is exact)."""
-        coarse = torch.floor(fine.clamp(-COARSE_FACTOR, rc * COARSE_FACTOR) / COARSE_FACTOR)
-        return coarse.long().clamp_(-1, rc) + 1
 
     # -- update -------------------------------------------------------------------------------------------------------
     @torch.no_grad()
