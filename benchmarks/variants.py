@@ -141,6 +141,7 @@ STUDIES: Dict[str, Study] = {
             ("near plane 0.83", ((M + "near_plane", 0.83),)),  # dtu_scan65: the nearest camera to the focus point
             # less the margin-1 cube's half-size (the default is its distance to the cube, 0.585)
             ("4096 rays per batch", (("pipeline.datamanager.train_num_rays_per_batch", 4096),)),
+            ("grid update every 2 steps", ((M + "occ_update_every", 2),)),
         ),
         scenes=("dtu_scan65",),
         points="300",

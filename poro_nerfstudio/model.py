@@ -51,6 +51,50 @@ def lpips_weights_available() -> bool:
     return any(checkpoints.glob("alexnet-owt-*.pth"))
 
 
+class PackedSamples:
+    """Packed samples of a batch of rays, sorted by ray (nerfacc's layout), and the rays they lie on.
+
+    ``t_mids`` are the sample points' distances along their rays (by default the midpoints of ``[t_starts, t_ends]``;
+    a thinned run keeps its representative's midpoint), ``deltas`` the step lengths the renderer integrates with.
+    ``marched_ray_indices`` are those of every marched sample, before thinning and termination (for diagnostics).
+    """
+
+    def __init__(self, rays_o: Tensor, rays_d: Tensor, ray_indices: Tensor, t_starts: Tensor, t_ends: Tensor,
+                 deltas: Tensor, t_mids: Optional[Tensor] = None, marched_ray_indices: Optional[Tensor] = None) -> None:
+        self.rays_o, self.rays_d = rays_o, rays_d
+        self.ray_indices, self.t_starts, self.t_ends, self.deltas = ray_indices, t_starts, t_ends, deltas
+        self.t_mids = (t_starts + t_ends) / 2 if t_mids is None else t_mids
+        self.marched_ray_indices = ray_indices if marched_ray_indices is None else marched_ray_indices
+        self._positions: Optional[Tensor] = None
+
+    @property
+    def positions(self) -> Tensor:
+        """``o + t_mid d`` per sample (computed on first use: the marched samples of a thinned batch never need it)."""
+        if self._positions is None:
+            with torch.no_grad():
+                self._positions = self.rays_o[self.ray_indices] + self.rays_d[self.ray_indices] * self.t_mids[:, None]
+        return self._positions
+
+    @property
+    def num_rays(self) -> int:
+        return self.rays_o.shape[0]
+
+    @property
+    def num_marched(self) -> int:
+        return self.marched_ray_indices.shape[0]
+
+    def subset(self, keep: Optional[Tensor]) -> "PackedSamples":
+        """The samples where ``keep`` (a bool mask) is True; all of them for None."""
+        if keep is None:
+            return self
+        out = PackedSamples.__new__(PackedSamples)
+        out.rays_o, out.rays_d, out.marched_ray_indices = self.rays_o, self.rays_d, self.marched_ray_indices
+        for name in ("ray_indices", "t_starts", "t_ends", "deltas", "t_mids"):
+            setattr(out, name, getattr(self, name)[keep])
+        out._positions = None if self._positions is None else self._positions[keep]
+        return out
+
+
 class PoroNerfactoModel(Model):
     """The poro-nerfacto model. See the module docstring for one step."""
 
@@ -192,103 +236,104 @@ class PoroNerfactoModel(Model):
             bg = "black"  # last_sample: replaced by the samples' colours in get_outputs; black for rays with none
         return compositing.get_background_color(bg, (num_rays, 3), device).expand(num_rays, 3)
 
-    @staticmethod
-    def _select(keep: Optional[Tensor], *tensors: Tensor) -> Tuple[Tensor, ...]:
-        return tensors if keep is None else tuple(t[keep] for t in tensors)
-
     def get_outputs(self, ray_bundle: RayBundle) -> Dict[str, Tensor | dict]:
+        """Render a batch of rays: the steps of the module docstring, one method each."""
         if self.training:
             self.camera_optimizer.apply_to_raybundle(ray_bundle)
         rays_o = ray_bundle.origins.reshape(-1, 3)
         rays_d = ray_bundle.directions.reshape(-1, 3)
-        num_rays = rays_o.shape[0]
-        device = rays_o.device
         camera_indices = ray_bundle.camera_indices.reshape(-1) if ray_bundle.camera_indices is not None else None
-
-        with torch.no_grad():
-            t_min, t_max, hit = ray_aabb_intersect(rays_o, rays_d, self.march_aabb)
-            t_min = t_min.clamp(min=self.near_plane)
-            t_max = torch.where(hit, t_max.clamp(max=self.config.far_plane), t_min)
-            jitter = torch.rand(num_rays, device=device) if self.training else False
-            t_starts, t_ends, ray_indices = march_rays(
-                rays_o, rays_d, t_min, t_max, self.delta0,
-                grid=self.occupancy_grid if self.config.skip_empty_space else None, jitter=jitter,
-                cone_angle=self.cone_angle,
-            )
-            num_marched = ray_indices.shape[0]
-            marched_indices = ray_indices
-            deltas = t_ends - t_starts
-            t_mids = (t_starts + t_ends) / 2
-            thinned = thin_samples(
-                ray_indices, t_starts, t_ends, num_rays, self.max_samples_per_ray, jitter=self.training
-            )
-            if thinned is not None:
-                rep, deltas, t_starts, t_ends = thinned
-                ray_indices, t_mids = ray_indices[rep], t_mids[rep]
-            positions = rays_o[ray_indices] + rays_d[ray_indices] * t_mids[:, None]
-        # A no-grad pass of the rho head, in rounds, finds where each ray terminates (sample_selection). With
-        # autograd (training) the survivors are evaluated again, differentiably; without (rendering) the pass's own
-        # outputs for them are the field's outputs, so they are kept rather than recomputed.
-        selection = dict(early_stop_eps=self.config.early_stop_eps, min_weight=self.min_weight)
-        if torch.is_grad_enabled():
-            keep = select_samples(self.field.logits, positions, ray_indices, num_rays, deltas, self.delta0, **selection)
-        else:
-            keep, logits, geo_features = select_and_evaluate(
-                self.field.logits_and_features, positions, ray_indices, num_rays, deltas, self.delta0, **selection
-            )
-        ray_indices, deltas, t_mids, positions, t_starts, t_ends = self._select(
-            keep, ray_indices, deltas, t_mids, positions, t_starts, t_ends
-        )
-        if torch.is_grad_enabled():
-            logits, geo_features = self.field.logits_and_features(positions)
-        weights, transmittance = weights_from_logits_packed(
-            logits, ray_indices, num_rays, deltas=deltas, delta0=self.delta0
-        )
+        marched = self._march(rays_o, rays_d)
+        samples, logits, geo_features = self._select_and_evaluate(marched)
         colour_logits = self.field.colour_logits(
-            geo_features, rays_d[ray_indices], camera_indices[ray_indices] if camera_indices is not None else None
+            geo_features, rays_d[samples.ray_indices],
+            camera_indices[samples.ray_indices] if camera_indices is not None else None,
         )
-        background = self.background(num_rays, device)
+        outputs = self._composite(samples, logits, colour_logits)
+        outputs.update(self._sample_counts(marched, samples, outputs["samples"]["weights"]))
+        return outputs
+
+    @torch.no_grad()
+    def _march(self, rays_o: Tensor, rays_d: Tensor) -> "PackedSamples":
+        """Steps 1-2: the marched samples in occupied cells (jittered in training), thinned to the per-ray budget."""
+        num_rays = rays_o.shape[0]
+        t_min, t_max, hit = ray_aabb_intersect(rays_o, rays_d, self.march_aabb)
+        t_min = t_min.clamp(min=self.near_plane)
+        t_max = torch.where(hit, t_max.clamp(max=self.config.far_plane), t_min)
+        jitter = torch.rand(num_rays, device=rays_o.device) if self.training else False
+        t_starts, t_ends, ray_indices = march_rays(
+            rays_o, rays_d, t_min, t_max, self.delta0,
+            grid=self.occupancy_grid if self.config.skip_empty_space else None, jitter=jitter,
+            cone_angle=self.cone_angle,
+        )
+        marched = PackedSamples(rays_o, rays_d, ray_indices, t_starts, t_ends, t_ends - t_starts)
+        thinned = thin_samples(ray_indices, t_starts, t_ends, num_rays, self.max_samples_per_ray, jitter=self.training)
+        if thinned is None:
+            return marched
+        rep, deltas, t_starts, t_ends = thinned
+        # The representative keeps its own midpoint; its step length is the run's (thin_samples).
+        return PackedSamples(rays_o, rays_d, ray_indices[rep], t_starts, t_ends, deltas, marched.t_mids[rep],
+                             marched_ray_indices=ray_indices)
+
+    def _select_and_evaluate(self, samples: "PackedSamples") -> Tuple["PackedSamples", Tensor, Tensor]:
+        """Steps 3-4: early termination by a no-grad pass in rounds, then the field at the survivors: evaluated again
+        with autograd when it is on (training), the pass's own outputs when it is off (rendering)."""
+        criteria = dict(early_stop_eps=self.config.early_stop_eps, min_weight=self.min_weight)
+        args = (samples.positions, samples.ray_indices, samples.num_rays, samples.deltas, self.delta0)
+        if not torch.is_grad_enabled():
+            keep, logits, geo_features = select_and_evaluate(self.field.logits_and_features, *args, **criteria)
+            return samples.subset(keep), logits, geo_features
+        samples = samples.subset(select_samples(self.field.logits, *args, **criteria))
+        logits, geo_features = self.field.logits_and_features(samples.positions)
+        return samples, logits, geo_features
+
+    def _composite(self, samples: "PackedSamples", logits: Tensor, colour_logits: Tensor) -> Dict[str, Tensor | dict]:
+        """Step 5: weights, colour over the background, accumulation and depth; and the packed tensors the losses
+        read (``outputs["samples"]``: a dict, so that whole-image rendering does not try to reshape it)."""
+        ray_indices, num_rays = samples.ray_indices, samples.num_rays
+        weights, _ = weights_from_logits_packed(logits, ray_indices, num_rays, deltas=samples.deltas, delta0=self.delta0)
+        colours = torch.sigmoid(colour_logits)
+        background = self.background(num_rays, logits.device)
         if self.background_color == "last_sample":  # nerfacto's: the last surviving sample's colour, with gradient
-            background = compositing.last_sample_per_ray(torch.sigmoid(colour_logits), ray_indices, num_rays, background)
+            background = compositing.last_sample_per_ray(colours, ray_indices, num_rays, background)
         rgb = compositing.composite_rgb(
-            weights, torch.sigmoid(colour_logits), background, ray_indices=ray_indices, num_rays=num_rays,
-            training=self.training,
+            weights, colours, background, ray_indices=ray_indices, num_rays=num_rays, training=self.training
         )  # in eval composite_rgb already clamps to [0, 1], as nerfstudio's renderer does
-        accumulation = compositing.accumulate_along_rays(weights, None, ray_indices=ray_indices, num_rays=num_rays)
-        depth = compositing.expected_depth(weights, t_mids, ray_indices=ray_indices, num_rays=num_rays)
-        per_ray = lambda values: compositing.accumulate_along_rays(  # noqa: E731
-            values, None, ray_indices=ray_indices, num_rays=num_rays
-        )
-        with torch.no_grad():
-            counted = lambda indices: torch.bincount(indices, minlength=num_rays).to(rays_o.dtype)[:, None]  # noqa: E731
-            useful = ray_indices[weights.detach() > USEFUL_WEIGHT]
-            # Entropy of the termination distribution p = w / acc along each ray (sharper surfaces: lower).
-            wlogw = per_ray(torch.special.xlogy(weights.detach(), weights.detach()))
-            acc = accumulation.detach()
-            entropy = torch.where(acc > 0, torch.log(acc.clamp(min=1e-30)) - wlogw / acc.clamp(min=1e-30), 0.0)
-        outputs: Dict[str, Tensor | dict] = {
+        return {
             "rgb": rgb,
-            "accumulation": accumulation,
-            "depth": depth,
-            "marched_samples_per_ray": counted(marched_indices),
-            "samples_per_ray": counted(ray_indices),
-            "useful_samples_per_ray": counted(useful),
-            "weight_entropy": entropy,
-            # Packed per-sample tensors for the MLE loss; a dict, so whole-image rendering skips it.
+            "accumulation": compositing.accumulate_along_rays(weights, None, ray_indices=ray_indices, num_rays=num_rays),
+            "depth": compositing.expected_depth(weights, samples.t_mids, ray_indices=ray_indices, num_rays=num_rays),
             "samples": {
                 "logits": logits,
                 "colour_logits": colour_logits,
-                "deltas": deltas,
+                "deltas": samples.deltas,
                 "ray_indices": ray_indices,
                 "num_rays": num_rays,
                 "background": background,
-                "num_marched": num_marched,
+                "num_marched": samples.num_marched,
                 "weights": weights,
-                "t_starts": t_starts,
-                "t_ends": t_ends,
+                "t_starts": samples.t_starts,
+                "t_ends": samples.t_ends,
             },
         }
-        return outputs
+
+    @torch.no_grad()
+    def _sample_counts(self, marched: "PackedSamples", kept: "PackedSamples", weights: Tensor) -> Dict[str, Tensor]:
+        """Diagnostics per ray: samples marched, evaluated (kept), useful (weight above ``USEFUL_WEIGHT``), and the
+        entropy of the termination distribution ``p = w / acc`` (sharper surfaces: lower)."""
+        num_rays = kept.num_rays
+        counted = lambda idx: torch.bincount(idx, minlength=num_rays).to(weights.dtype)[:, None]  # noqa: E731
+        w = weights.detach()
+        per_ray = lambda v: compositing.accumulate_along_rays(v, None, ray_indices=kept.ray_indices, num_rays=num_rays)  # noqa: E731
+        acc = per_ray(w)
+        wlogw = per_ray(torch.special.xlogy(w, w))
+        entropy = torch.where(acc > 0, torch.log(acc.clamp(min=1e-30)) - wlogw / acc.clamp(min=1e-30), 0.0)
+        return {
+            "marched_samples_per_ray": counted(marched.marched_ray_indices),
+            "samples_per_ray": counted(kept.ray_indices),
+            "useful_samples_per_ray": counted(kept.ray_indices[w > USEFUL_WEIGHT]),
+            "weight_entropy": entropy,
+        }
 
     def get_metrics_dict(self, outputs, batch) -> Dict[str, Tensor]:
         gt_rgb = compositing.blend_background(batch["image"].to(self.device), outputs["samples"]["background"])
