@@ -142,6 +142,7 @@ STUDIES: Dict[str, Study] = {
             # less the margin-1 cube's half-size (the default is its distance to the cube, 0.585)
             ("4096 rays per batch", (("pipeline.datamanager.train_num_rays_per_batch", 4096),)),
             ("grid update every 2 steps", ((M + "occ_update_every", 2),)),
+            ("max_res 256", ((M + "max_res", 256),)),
         ),
         scenes=("dtu_scan65",),
         points="300",
@@ -268,6 +269,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         "Lets a long study run a variant at a time, between other jobs")
     parser.add_argument("--runs-dir", type=Path, default=DEFAULT_RUNS_DIR)
     parser.add_argument("--out-dir", type=Path, default=DEFAULT_RESULTS_DIR)
+    parser.add_argument("--prefix", default=None, help="output file prefix (default: the study's)")
     args = parser.parse_args(argv)
     study = STUDIES[args.study]
     args.scenes = args.scenes or list(study.scenes)
@@ -280,7 +282,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                     if label in wanted or _trained(args.runs_dir, spec)]
     facts = provenance.facts()
     t0 = time.perf_counter()
-    prefix = study.prefix or args.study
+    prefix = args.prefix or study.prefix or args.study
     csv_path = args.out_dir / f"{prefix}.csv"
     results = run_many([spec for _, spec in labelled], args.runs_dir, csv_path, command=facts["command"])
     rows = labelled_rows(results, labelled)
