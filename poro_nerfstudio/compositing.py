@@ -14,8 +14,8 @@ Background colours follow nerfstudio's ``RGBRenderer`` (``combine_rgb``, ``get_b
 ``blend_background``, ``blend_background_for_loss_computation``); see :func:`composite_rgb`. Depth follows
 nerfstudio's ``DepthRenderer(method="expected")``.
 
-Dtypes: float16 and bfloat16 are summed in float32 and rounded back; float32 and float64 run in their own
-precision. Everything is pure torch and device-agnostic (no nerfacc CUDA), and nerfstudio is never imported (its
+Dtypes: float16 and bfloat16 are summed in float32 and rounded back once, at the end (the depth's ``+ 1e-10`` is
+added in float32: in float16 it rounds to 0); float32 and float64 run in their own precision. Everything is pure torch and device-agnostic (no nerfacc CUDA), and nerfstudio is never imported (its
 viewer's background override is read only if nerfstudio is already loaded).
 """
 
@@ -185,6 +185,9 @@ def composite_rgb(
     packed = _is_packed(ray_indices, num_rays)
     if rgb.shape[-1] != 3 or rgb.shape[:-1] != weights.shape:
         raise ValueError(f"rgb must be weights' shape plus 3: weights {tuple(weights.shape)}, rgb {tuple(rgb.shape)}")
+    out_dtype = torch.promote_types(weights.dtype, rgb.dtype)
+    dtype = compute_dtype(weights.dtype, rgb.dtype)  # one rounding to out_dtype, at the end
+    weights, rgb = weights.to(dtype), rgb.to(dtype)
     if not training:
         rgb = torch.nan_to_num(rgb)
     comp_rgb = accumulate_along_rays(weights, rgb, ray_indices, num_rays)
@@ -192,7 +195,7 @@ def composite_rgb(
     if override is not None:
         background = override
     if isinstance(background, str) and background == "random":
-        return comp_rgb if training else comp_rgb.clamp(0.0, 1.0)
+        return (comp_rgb if training else comp_rgb.clamp(0.0, 1.0)).to(out_dtype)
     if isinstance(background, str) and background == "last_sample":
         if packed:
             raise ValueError("background 'last_sample' is not defined for packed samples (nerfstudio neither)")
@@ -200,7 +203,7 @@ def composite_rgb(
     accumulation = accumulate_along_rays(weights, None, ray_indices, num_rays)
     bg = get_background_color(background, tuple(comp_rgb.shape), comp_rgb.device, comp_rgb.dtype)
     comp_rgb = comp_rgb + bg * (1.0 - accumulation)
-    return comp_rgb if training else comp_rgb.clamp(0.0, 1.0)
+    return (comp_rgb if training else comp_rgb.clamp(0.0, 1.0)).to(out_dtype)
 
 
 def last_sample_per_ray(
@@ -310,17 +313,22 @@ def expected_depth(
     """
     if t_mids.shape != weights.shape:
         raise ValueError(f"t_mids must have weights' shape {tuple(weights.shape)}, got {tuple(t_mids.shape)}")
+    out_dtype = torch.promote_types(weights.dtype, t_mids.dtype)
+    dtype = compute_dtype(weights.dtype, t_mids.dtype)  # DEPTH_EPS is 0 in float16: an empty ray was 0 / 0
+    weights, t_mids = weights.to(dtype), t_mids.to(dtype)
     numerator = accumulate_along_rays(weights, t_mids[..., None], ray_indices, num_rays)
     accumulation = accumulate_along_rays(weights, None, ray_indices, num_rays)
     depth = numerator / (accumulation + DEPTH_EPS)
     if near is None and far is None:
         if t_mids.numel() == 0:
-            return depth
-        near, far = t_mids.min().to(depth.dtype), t_mids.max().to(depth.dtype)
+            return depth.to(out_dtype)
+        near, far = t_mids.min(), t_mids.max()
     if isinstance(near, Tensor) or isinstance(far, Tensor):
-        return torch.clamp(
+        depth = torch.clamp(
             depth,
             min=None if near is None else torch.as_tensor(near, dtype=depth.dtype, device=depth.device),
             max=None if far is None else torch.as_tensor(far, dtype=depth.dtype, device=depth.device),
         )
-    return torch.clamp(depth, min=near, max=far)
+    else:
+        depth = torch.clamp(depth, min=near, max=far)
+    return depth.to(out_dtype)

@@ -36,7 +36,9 @@ Where it breaks:
 - float16 / bfloat16 inputs are computed and returned in float32: a long saturated ray sums ``tau`` past the
   float16 range (64 samples at ``a = 1e4`` give 6.4e5 > 65504).
 - ``temp`` far below the spread of the event costs makes the loss the hard minimum, whose gradient reaches one
-  event only; the gradient stays finite for any ``temp > 0``.
+  event only. Values and gradients stay finite for any ``temp`` down to the compute dtype's smallest normal number
+  (``-cost / temp`` is never formed: the costs are shifted by their minimum first); a smaller ``temp`` raises
+  ``ValueError`` (docs/half_precision.md).
 - Packed ``ray_indices`` must be sorted and lie in ``[0, num_rays)``: ``scan.exclusive_cumsum_packed``
   checks both (one device sync) and raises ``ValueError``.
 - ``tau`` comes from ``transmittance.tau_from_logits`` (torch's ``softplus``, linear above ``a = 20``): in float64
@@ -108,6 +110,23 @@ def _check_hyper(temp: float, s: float, eps: float, delta0: float) -> None:
     _positive_float("s", s, "the colour standard deviation in logit units, e.g. 1.0")
     _positive_float("eps", eps, "the colour clamp, e.g. 1e-3", upper=0.5)
     _positive_float("delta0", delta0, "the reference step length of the porosity, e.g. the marching step")
+
+
+def _check_temp(temp: float, dtype: torch.dtype) -> None:
+    """Raise ValueError for a ``temp`` below the smallest normal number of the compute dtype.
+
+    The soft minimum is computed as ``m - temp * log(sum_k exp(-(L_k - m) / temp))`` with ``m = min_k L_k``, so
+    every ``(L_k - m) / temp`` is ``>= 0`` (``+inf`` at worst, giving ``exp = 0``) and the cheapest event gives
+    ``exp(0) = 1``: finite for any ``temp`` the dtype can hold. Below ``finfo(dtype).tiny`` (1.2e-38 in float32)
+    ``temp`` is subnormal or rounds to 0, and ``0 / 0`` would be NaN.
+    """
+    tiny = torch.finfo(dtype).tiny
+    if float(temp) < tiny:
+        raise ValueError(
+            f"temp={temp!r} is below the smallest normal {dtype} number ({tiny:.3g}): the loss is computed in {dtype} "
+            f"and cannot divide by it. Use temp >= {tiny:.3g} (the loss is then the hard minimum of the event costs "
+            "to within temp * log(N + 1)), or float64 inputs."
+        )
 
 
 def _check_colours(gt_rgb: Tensor, background: Tensor, batch_shape: tuple) -> None:
@@ -310,6 +329,7 @@ def mle_loss(
     _check_deltas(deltas, logits)
 
     dtype = _compute_dtype(logits, colour_logits, gt_rgb, background)
+    _check_temp(temp, dtype)
     logits, colour_logits = logits.to(dtype), colour_logits.to(dtype)
     deltas = None if deltas is None else deltas.to(dtype)
     ray_indices = ray_indices.long()
@@ -328,7 +348,13 @@ def mle_loss(
         + tau_before
     )
     escape_cost = (z - z_bg).square().sum(-1) * inv_two_s2 + tau_total
-    return -temp * _segment_logsumexp_with_extra(-stop_cost / temp, -escape_cost / temp, ray_indices, num_rays)
+    # Shift by each ray's cheapest event before dividing by temp (see _check_temp): -cost / temp overflows to -inf
+    # for every event once cost / temp > finfo.max, and the log-sum-exp of all -inf is NaN.
+    m = escape_cost.detach().scatter_reduce(0, ray_indices, stop_cost.detach(), reduce="amin", include_self=True)
+    shifted = _segment_logsumexp_with_extra(
+        -(stop_cost - m[ray_indices]) / temp, -(escape_cost - m) / temp, ray_indices, num_rays
+    )
+    return m - temp * shifted
 
 
 def _exclusive_cumsum_batched(values: Float[Tensor, "*bs num_samples"]) -> Float[Tensor, "*bs num_samples"]:
@@ -369,6 +395,7 @@ def mle_loss_batched(
     _check_deltas(deltas, logits)
 
     dtype = _compute_dtype(logits, colour_logits, gt_rgb, background)
+    _check_temp(temp, dtype)
     logits, colour_logits = logits.to(dtype), colour_logits.to(dtype)
     deltas = None if deltas is None else deltas.to(dtype)
 
@@ -384,7 +411,8 @@ def mle_loss_batched(
     )
     escape_cost = (z - z_bg).square().sum(-1) * inv_two_s2 + tau.sum(-1)
     costs = torch.cat([stop_cost, escape_cost[..., None]], dim=-1)
-    return -temp * torch.logsumexp(-costs / temp, dim=-1)
+    m = costs.detach().amin(dim=-1, keepdim=True)  # the shift of mle_loss: no -inf / -inf when temp is tiny
+    return m[..., 0] - temp * torch.logsumexp(-(costs - m) / temp, dim=-1)
 
 
 def reference_mle_loss(

@@ -26,8 +26,9 @@ An *empty* sample (one that changes nothing) is written ``logits = -inf`` or ``d
 and ``rho = 0`` exactly, with zero gradient. ``logits = +inf`` is an opaque sample and is fine, except together with
 ``deltas = 0`` (``0 * inf = nan``).
 
-Dtypes: float16 and bfloat16 are accepted, the math runs in float32 inside and results come back in the input dtype;
-float32 and float64 run in their own precision. Everything is pure torch and device-agnostic (no nerfacc CUDA).
+Dtypes: float16 and bfloat16 are accepted, the math runs in float32 inside and weights and transmittance (in
+``[0, 1]``) come back in the input dtype; ``tau`` (unbounded) stays in float32. float32 and float64 run in their own
+precision. Everything is pure torch and device-agnostic (no nerfacc CUDA).
 """
 
 from __future__ import annotations
@@ -99,22 +100,24 @@ def tau_from_logits(
         \tau_i = \frac{\delta_i}{\delta_0}\,\operatorname{softplus}(a_i) = -\log(1 - \rho_i)
 
     ``deltas=None`` means every step equals ``delta0`` (then ``tau = softplus(logits)``). ``deltas`` must broadcast
-    to ``logits``; the result has the shape of ``logits`` and its dtype.
+    to ``logits``; the result has the shape of ``logits`` and the compute dtype (:func:`scan.compute_dtype`:
+    float32 for float16 / bfloat16 inputs, which are not rounded back).
 
     Example: ``a = 0`` gives ``tau = log 2 = 0.6931`` (``rho = 0.5``); half a step (``delta = delta0 / 2``) gives
     ``tau = 0.3466`` (``rho = 0.2929``), and two such halves compose to ``rho = 0.5`` again.
 
     Where it breaks: ``softplus`` is linear beyond ``a = 20`` (torch's threshold), exact to float rounding;
     ``a = -inf`` gives ``tau = 0`` with zero gradient; ``a = +inf`` gives ``inf`` (times ``deltas = 0``: ``nan``).
-    float16 / bfloat16 are computed in float32 and rounded back (``tau`` of ``a = -20`` is ``2.1e-9``, which float16
-    flushes to 0).
+    float16 / bfloat16 come back in float32: ``tau`` is unbounded, and rounded to float16 it was ``inf`` once
+    ``(delta / delta0) softplus(a) > 65504`` (``a = 20`` over ``delta = 1e4 delta0``), and 0 below 6e-8 (``a = -20``
+    gives ``2.1e-9``); bfloat16 keeps the range but only 8 bits (docs/half_precision.md).
     """
     _check_deltas(logits, deltas, delta0)
     dtype = compute_dtype(logits.dtype, *(() if deltas is None else (deltas.dtype,)))
     tau = F.softplus(logits.to(dtype))
     if deltas is not None:
         tau = tau * (deltas.to(dtype) / delta0)
-    return tau.to(logits.dtype)
+    return tau
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -303,7 +306,7 @@ def reference_weights_from_logits(
     rho = 1.0 - torch.exp(-tau)
     ones = torch.ones_like(rho[..., :1])
     transmittance = torch.cumprod(torch.cat([ones, 1.0 - rho[..., :-1]], dim=-1), dim=-1)
-    return rho * transmittance, transmittance
+    return (rho * transmittance).to(logits.dtype), transmittance.to(logits.dtype)
 
 
 def reference_weights_from_logits_packed(

@@ -442,7 +442,7 @@ def test_property_half_dtypes_round_trip(logits, dtype):
     packed, ray_indices = packed_from_batched(a)
     w_p, t_p = weights_from_logits_packed(packed, ray_indices, a.shape[0])
     assert w_p.dtype == dtype and torch.equal(w_p, weights.reshape(-1))
-    assert tau_from_logits(a).dtype == dtype
+    assert tau_from_logits(a).dtype == torch.float32  # tau is unbounded: not rounded back (test_half_precision.py)
     assert accumulate_along_rays(weights).dtype == dtype
 
 
