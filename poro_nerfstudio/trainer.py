@@ -2,9 +2,10 @@
 
 - **CPU fallback.** ``--machine.device-type cuda`` (nerfstudio's default) on a machine without CUDA trains on the CPU,
   and says so, instead of failing; mixed precision is turned off there (CPU autocast would run in bfloat16).
-- **Atomic checkpoints.** A checkpoint is written to a temporary file beside the checkpoint folder, flushed to disk,
-  and renamed onto ``step-XXXXXXXXX.ckpt``: a crash mid-write leaves the previous checkpoints intact and no partial
-  file where nerfstudio's ``--load-dir`` looks.
+- **Atomic checkpoints.** A checkpoint is written to a temporary file beside the checkpoint folder, fsynced, renamed
+  onto ``step-XXXXXXXXX.ckpt`` and its folder fsynced: a crash mid-write leaves the previous checkpoints intact and no
+  partial file where nerfstudio's ``--load-dir`` looks; with ``--save-only-latest-checkpoint`` the older ones are
+  deleted only once the new one is durable.
 - **No numpy in checkpoints.** nerfstudio's ``ExponentialDecayScheduler`` stores numpy floats in its state dict;
   ``torch.load`` in torch >= 2.6 defaults to ``weights_only=True`` and refuses them, which breaks ``ns-eval``,
   ``ns-render`` and resuming. Every numpy scalar or array is converted to Python or torch before saving.
@@ -15,6 +16,8 @@
 - **Non-finite guard.** A NaN or Inf in the loss or in a gradient stops training before the optimiser step, with an
   error naming the step and the tensor; no checkpoint is written after it, so the last checkpoint holds good state.
   It is hooked into nerfstudio's own ``train_iteration``, not a copy of it, so ``--log-gradients`` works as there.
+  With a grad scaler (``--mixed-precision``), which skips such steps by itself, each skipped step is reported with
+  the tensor, and ``--max-skipped-steps`` (10) in a row stop training the same way.
 """
 
 from __future__ import annotations
@@ -53,8 +56,26 @@ def to_torch_native(obj: Any) -> Any:
     return obj
 
 
+def fsync_directory(directory: Path) -> None:
+    """Flush a directory's entries (a rename or an unlink in it) to disk; a no-op where directories cannot be opened
+    (Windows)."""
+    try:
+        fd = os.open(directory, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 def save_atomically(state: dict, path: Path) -> None:
-    """``torch.save`` to ``path`` so that a crash leaves either the old file or the complete new one."""
+    """``torch.save`` to ``path`` so that a crash, or a power cut, leaves either the old file or the complete new one.
+
+    The bytes go to a temporary file, which is fsynced, renamed onto ``path``, and then both directories are fsynced
+    (the new entry in ``path``'s, the removed temporary name in its parent's): when this returns the new file is
+    durable, and only then may the caller delete older checkpoints.
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.parent.parent / f".{path.name}.partial"  # outside the folder that --load-dir lists
     with open(tmp, "wb") as f:
@@ -62,23 +83,30 @@ def save_atomically(state: dict, path: Path) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+    fsync_directory(path.parent)
+    fsync_directory(tmp.parent)
+
+
+def first_nonfinite(loss_dict: dict, named_parameters) -> Optional[str]:
+    """What is not finite, first among the loss terms, then the gradients: ``"loss term 'rgb_loss' is nan"``,
+    ``"gradient of 'field.encoding.table' has 3 non-finite entries"``; None if everything is finite."""
+    for name, value in loss_dict.items():
+        if not torch.isfinite(value).all():
+            return f"loss term '{name}' is {value.detach().flatten()[0].item()}"
+    for name, param in named_parameters:
+        if param.grad is not None and not torch.isfinite(param.grad).all():
+            return f"gradient of '{name}' has {(~torch.isfinite(param.grad)).sum().item()} non-finite entries"
+    return None
 
 
 def check_finite(step: int, loss_dict: dict, named_parameters) -> None:
     """Raise :class:`NonFiniteError` naming the step and the first non-finite loss term or gradient."""
-    for name, value in loss_dict.items():
-        if not torch.isfinite(value).all():
-            raise NonFiniteError(
-                f"step {step}: loss term '{name}' is {value.detach().flatten()[0].item()}. Training stopped before the "
-                "optimiser step; the last checkpoint is untouched. Try a smaller learning rate, or report the config."
-            )
-    for name, param in named_parameters:
-        if param.grad is not None and not torch.isfinite(param.grad).all():
-            bad = (~torch.isfinite(param.grad)).sum().item()
-            raise NonFiniteError(
-                f"step {step}: gradient of '{name}' has {bad} non-finite entries. Training stopped before the "
-                "optimiser step; the last checkpoint is untouched. Try a smaller learning rate, or report the config."
-            )
+    what = first_nonfinite(loss_dict, named_parameters)
+    if what is not None:
+        raise NonFiniteError(
+            f"step {step}: {what}. Training stopped before the optimiser step; the last checkpoint is untouched. "
+            "Try a smaller learning rate, or report the config."
+        )
 
 
 @dataclass
@@ -92,6 +120,17 @@ class PoroTrainerConfig(TrainerConfig):
     None: exactly ``max_num_iterations``. See :func:`auto_iterations`."""
     min_num_iterations: int = 1000
     """Floor of the automatic length (the bundled 100x100 scene passes 30 dB by then)."""
+    max_skipped_steps: int = 10
+    """With a grad scaler (``--mixed-precision``, ``--use-grad-scaler``): stop after this many optimiser steps in a
+    row that the scaler skipped for a non-finite loss or gradient. Each skip halves the scale (65536 -> 64 after 10),
+    which cures float16 gradient overflow within a few steps; a NaN, or an inf in the forward pass, it never cures."""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.max_skipped_steps, bool) or not isinstance(self.max_skipped_steps, int) or self.max_skipped_steps < 1:
+            raise ValueError(
+                f"--max-skipped-steps must be an int >= 1 (consecutive steps the grad scaler may skip), got "
+                f"{self.max_skipped_steps!r}; the default is 10."
+            )
 
 
 def auto_iterations(pixels: int, rays_per_batch: int, epochs: Optional[float], min_iterations: int,
@@ -140,6 +179,9 @@ class PoroTrainer(Trainer):
         super().__init__(config, local_rank=local_rank, world_size=world_size)
         self._nonfinite = False
         self._interrupted: Optional[int] = None  # the signal received during training, if any
+        self._scale_before: Optional[float] = None  # the grad scaler's scale at this step's optimiser step
+        self._nonfinite_at_step: Optional[str] = None  # what was not finite then (first_nonfinite)
+        self._skipped_in_a_row = 0
 
     def setup(self, test_mode="val") -> None:
         super().setup(test_mode=test_mode)
@@ -178,6 +220,36 @@ class PoroTrainer(Trainer):
         )
         raise SystemExit(128 + self._interrupted)
 
+    def train_iteration(self, step: int):
+        """nerfstudio's iteration; with a grad scaler, a skipped optimiser step is reported and counted after it."""
+        self._scale_before = None
+        out = super().train_iteration(step)
+        if self._scale_before is not None:
+            self._count_skipped_step(step, self.grad_scaler.get_scale())
+        return out
+
+    def _count_skipped_step(self, step: int, scale_after: float) -> None:
+        """A scale that went down means the scaler skipped the step (nerfstudio's own test before its scheduler
+        step): warn, and raise :class:`NonFiniteError` after ``max_skipped_steps`` in a row."""
+        if not scale_after < self._scale_before:
+            self._skipped_in_a_row = 0
+            return
+        self._skipped_in_a_row += 1
+        what = self._nonfinite_at_step or "a non-finite gradient outside the model's parameters"
+        limit = getattr(self.config, "max_skipped_steps", 10)
+        CONSOLE.print(
+            f"[yellow]step {step}: the grad scaler skipped the optimiser step ({what}); scale {self._scale_before:g} -> "
+            f"{scale_after:g}, {self._skipped_in_a_row} skipped in a row (training stops at {limit})."
+        )
+        if self._skipped_in_a_row >= limit:
+            self._nonfinite = True
+            raise NonFiniteError(
+                f"step {step}: the grad scaler skipped {self._skipped_in_a_row} optimiser steps in a row "
+                f"(steps {step - self._skipped_in_a_row + 1}-{step}, --max-skipped-steps {limit}); at step {step} the "
+                f"{what}. The parameters are those of the last step taken, and no checkpoint is written from here. "
+                "Try a smaller learning rate, training without --mixed-precision, or report the config."
+            )
+
     def save_checkpoint(self, step: int) -> None:
         if self._nonfinite:
             CONSOLE.print(f"[red]Not writing a checkpoint at step {step}: the state is not finite.")
@@ -191,11 +263,12 @@ class PoroTrainer(Trainer):
             "scalers": self.grad_scaler.state_dict(),
         }
         ckpt_path = self.checkpoint_dir / f"step-{step:09d}.ckpt"
-        save_atomically(to_torch_native(state), ckpt_path)
+        save_atomically(to_torch_native(state), ckpt_path)  # durable when it returns: only then drop the older ones
         if self.config.save_only_latest_checkpoint:
             for f in self.checkpoint_dir.glob("*.ckpt"):
                 if f != ckpt_path:
                     f.unlink()
+            fsync_directory(self.checkpoint_dir)
 
     def _guard_optimizer_step(self, optimizers) -> None:
         """Run :func:`check_finite` inside nerfstudio's own ``train_iteration``, between its backward pass and its
@@ -211,7 +284,12 @@ class PoroTrainer(Trainer):
             return out
 
         def checked_step(grad_scaler, param_groups):
-            if not self.mixed_precision and "losses" in seen:  # with a grad scaler, Inf gradients skip the step
+            if "losses" in seen and grad_scaler.is_enabled():
+                # The scaler skips a non-finite step itself; record what it will skip for (gradients are still
+                # scaled here, which leaves their finiteness alone) and let train_iteration count it.
+                self._scale_before = grad_scaler.get_scale()
+                self._nonfinite_at_step = first_nonfinite(seen["losses"], pipeline.model.named_parameters())
+            elif "losses" in seen:
                 try:
                     check_finite(seen["step"], seen["losses"], pipeline.model.named_parameters())
                 except NonFiniteError:

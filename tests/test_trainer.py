@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -133,3 +134,99 @@ def test_ns_train_default_length_follows_the_data(tmp_path):
     trainer = config.setup(local_rank=0, world_size=1)
     trainer.setup()
     assert trainer.config.max_num_iterations == 1000
+
+
+def scaled_trainer(tmp_path: Path, max_skipped: int):
+    """tiny_trainer with torch's own GradScaler, enabled on the CPU (torch >= 2.3 supports it there; nerfstudio's
+    torch.cuda.amp.GradScaler disables itself without CUDA), as nerfstudio uses it under --mixed-precision."""
+    trainer = tiny_trainer(tmp_path)
+    trainer.config.max_skipped_steps = max_skipped
+    trainer.grad_scaler = torch.amp.GradScaler("cpu", init_scale=2.0**10, enabled=True)
+    assert trainer.grad_scaler.is_enabled()
+    return trainer
+
+
+def test_grad_scaler_skips_are_reported_counted_and_stop_training(tmp_path: Path, capsys):
+    """A NaN loss at steps 2-4: the real GradScaler skips each step (the parameters stay those of step 1), each skip
+    is reported with the loss term, and the third in a row stops training; no checkpoint at or after it. Without the
+    count the run would go on skipping silently to the last step."""
+    trainer = scaled_trainer(tmp_path, max_skipped=3)
+    real = trainer.pipeline.model.get_loss_dict
+    tables = {}
+
+    def poisoned(outputs, batch, metrics_dict=None):
+        tables[trainer.step] = trainer.pipeline.model.field.encoding.table.detach().clone()
+        losses = real(outputs, batch, metrics_dict)
+        if trainer.step >= 2:
+            losses["rgb_loss"] = losses["rgb_loss"] * math.nan
+        return losses
+
+    trainer.pipeline.model.get_loss_dict = poisoned
+    with pytest.raises(NonFiniteError, match=r"step 4: the grad scaler skipped 3 optimiser steps in a row \(steps 2-4"):
+        trainer.train()
+    out = capsys.readouterr().out
+    assert out.count("the grad scaler skipped the optimiser step (loss term 'rgb_loss' is nan)") == 3, out[-3000:]
+    assert trainer.grad_scaler.get_scale() == 2.0**10 / 8, "three backoffs of 1/2"
+    assert torch.equal(tables[2], tables[4]) and torch.equal(tables[4], trainer.pipeline.model.field.encoding.table)
+    assert not torch.equal(tables[0], tables[2]), "steps 0 and 1 did train"
+    saved = sorted(p.name for p in trainer.checkpoint_dir.glob("*.ckpt"))
+    assert saved == [f"step-{k:09d}.ckpt" for k in (1, 2, 3)], saved  # skipped steps changed nothing; none at 4
+
+
+def test_grad_scaler_count_resets_after_a_good_step_and_names_the_gradient(tmp_path: Path):
+    """An Inf gradient (finite loss) at steps 1, 2, then 4, 5, 6: the good step 3 resets the count, so with
+    max_skipped_steps 3 training stops at step 6, naming the parameter whose gradient was not finite."""
+    trainer = scaled_trainer(tmp_path, max_skipped=3)
+    trainer.config.max_num_iterations = 10
+    table = trainer.pipeline.model.field.encoding.table
+    bad = {1, 2, 4, 5, 6}
+    table.register_hook(lambda g: g.index_fill(0, torch.tensor([0]), math.inf) if trainer.step in bad else g)
+    with pytest.raises(NonFiniteError, match=r"step 6: .* 3 optimiser steps in a row \(steps 4-6.*gradient of "
+                                             r"'field.encoding.table' has \d+ non-finite entries"):  # fmt: skip
+        trainer.train()
+
+
+def test_max_skipped_steps_is_checked():
+    from poro_nerfstudio.trainer import PoroTrainerConfig
+
+    with pytest.raises(ValueError, match="--max-skipped-steps must be an int >= 1"):
+        PoroTrainerConfig(max_skipped_steps=0)
+
+
+def test_checkpoint_is_durable_before_the_previous_one_is_deleted(tmp_path: Path, monkeypatch):
+    """With --save-only-latest-checkpoint: the new file is fsynced, renamed, its folder fsynced, and only then is the
+    old checkpoint unlinked (os.fsync, os.replace and Path.unlink are recorded in order; an fsync's target is read
+    from /proc/self/fd)."""
+    trainer = tiny_trainer(tmp_path)
+    trainer.config.save_only_latest_checkpoint = True
+    trainer.save_checkpoint(1)
+    events = []
+    real_fsync, real_replace, real_unlink = os.fsync, os.replace, Path.unlink
+
+    def fsync(fd):
+        events.append(("fsync", Path(os.readlink(f"/proc/self/fd/{fd}"))))
+        return real_fsync(fd)
+
+    def replace(src, dst):
+        events.append(("replace", Path(dst)))
+        return real_replace(src, dst)
+
+    def unlink(self, *args, **kwargs):
+        events.append(("unlink", self))
+        return real_unlink(self, *args, **kwargs)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(os, "replace", replace)
+    monkeypatch.setattr(Path, "unlink", unlink)
+    trainer.save_checkpoint(2)
+    monkeypatch.undo()
+    ckpt_dir = trainer.checkpoint_dir.resolve()
+    new, old = ckpt_dir / "step-000000002.ckpt", ckpt_dir / "step-000000001.ckpt"
+    names = [(kind, p.resolve() if kind != "fsync" else p) for kind, p in events]
+    tmp_fsync = next(i for i, (k, p) in enumerate(names) if k == "fsync" and p.name == ".step-000000002.ckpt.partial")
+    renamed = names.index(("replace", new))
+    dir_fsync = next(i for i, e in enumerate(names) if e == ("fsync", ckpt_dir) and i > renamed)
+    deleted = names.index(("unlink", old))
+    assert tmp_fsync < renamed < dir_fsync < deleted, names
+    assert ("fsync", ckpt_dir.parent) in names[renamed:deleted], "the temporary name's folder too"
+    assert sorted(p.name for p in ckpt_dir.glob("*.ckpt")) == [new.name]
