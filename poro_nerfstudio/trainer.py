@@ -9,6 +9,10 @@
 - **No numpy in checkpoints.** nerfstudio's ``ExponentialDecayScheduler`` stores numpy floats in its state dict;
   ``torch.load`` in torch >= 2.6 defaults to ``weights_only=True`` and refuses them, which breaks ``ns-eval``,
   ``ns-render`` and resuming. Every numpy scalar or array is converted to Python or torch before saving.
+- **Resume restores the random streams.** Checkpoints also hold the torch, CUDA, Python and numpy random states
+  (:func:`rng_state`), restored after nerfstudio's own loading, so a resumed run draws the same rays, jitter and grid
+  cells as an uninterrupted one; what the checkpoint lacks (model entries, optimiser groups, schedulers) is named
+  instead of silently left at its initial value.
 - **Interrupts save.** SIGINT (Ctrl-C) or SIGTERM (what a scheduler sends before it kills a job) during training
   lets the current iteration finish, writes a checkpoint of it (atomically) and exits with status 128 + the signal
   (130, 143); ``ns-train ... --load-dir <run>/nerfstudio_models`` resumes from it. A second signal exits at once
@@ -24,6 +28,7 @@ from __future__ import annotations
 
 import math
 import os
+import random
 import signal
 import threading
 from dataclasses import dataclass, field
@@ -54,6 +59,32 @@ def to_torch_native(obj: Any) -> Any:
         converted = [to_torch_native(v) for v in obj]
         return type(obj)(converted) if not hasattr(obj, "_fields") else type(obj)(*converted)
     return obj
+
+
+def rng_state() -> dict:
+    """The random streams that decide the next training step, as plain tensors, ints and lists (``weights_only``-
+    loadable): torch's CPU generator (nerfstudio's pixel sampler, the marcher's jitter, random backgrounds, the
+    occupancy grid's cell draws), every CUDA device's when CUDA is in use, and Python's and numpy's global ones
+    (which nerfstudio seeds from ``--machine.seed`` and some of its samplers and dataloaders draw from)."""
+    version, internal, gauss = random.getstate()
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    return {
+        "torch": torch.get_rng_state(),
+        "cuda": list(torch.cuda.get_rng_state_all()) if torch.cuda.is_initialized() else [],
+        "python": [version, list(internal), gauss],
+        "numpy": [kind, torch.from_numpy(keys.astype(np.int64)), int(pos), int(has_gauss), float(cached)],
+    }
+
+
+def set_rng_state(state: dict) -> None:
+    """Restore what :func:`rng_state` returned (the CUDA streams only where CUDA is available)."""
+    torch.set_rng_state(state["torch"])
+    if state["cuda"] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
+    kind, keys, pos, has_gauss, cached = state["numpy"]
+    np.random.set_state((kind, keys.numpy().astype(np.uint32), pos, has_gauss, cached))
 
 
 def fsync_directory(directory: Path) -> None:
@@ -261,6 +292,7 @@ class PoroTrainer(Trainer):
             "optimizers": {k: v.state_dict() for (k, v) in self.optimizers.optimizers.items()},
             "schedulers": {k: v.state_dict() for (k, v) in self.optimizers.schedulers.items()},
             "scalers": self.grad_scaler.state_dict(),
+            "rng": rng_state(),
         }
         ckpt_path = self.checkpoint_dir / f"step-{step:09d}.ckpt"
         save_atomically(to_torch_native(state), ckpt_path)  # durable when it returns: only then drop the older ones
@@ -269,6 +301,46 @@ class PoroTrainer(Trainer):
                 if f != ckpt_path:
                     f.unlink()
             fsync_directory(self.checkpoint_dir)
+
+    def _checkpoint_to_load(self) -> Optional[Path]:
+        """The file nerfstudio's ``_load_checkpoint`` reads (its rule: ``--load-step`` or the latest in ``--load-dir``,
+        else ``--load-checkpoint``), or None."""
+        cfg = self.config
+        if cfg.load_dir is not None:
+            step = cfg.load_step
+            if step is None:
+                step = sorted(int(x[x.find("-") + 1 : x.find(".")]) for x in os.listdir(cfg.load_dir))[-1]
+            return Path(cfg.load_dir) / f"step-{step:09d}.ckpt"
+        return None if cfg.load_checkpoint is None else Path(cfg.load_checkpoint)
+
+    def _load_checkpoint(self) -> None:
+        """nerfstudio's resume (model, optimisers, schedulers, grad scaler, step), then the random streams, and a
+        warning for anything the checkpoint lacks: nerfstudio's ``Pipeline.load_state_dict`` falls back to
+        ``strict=False`` without a word, and ``load_optimizers`` skips groups that are not in the file."""
+        super()._load_checkpoint()
+        path = self._checkpoint_to_load()
+        if path is None:
+            return
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        pipeline = self.pipeline.module if hasattr(self.pipeline, "module") else self.pipeline
+        saved = {k[len("module.") :] if k.startswith("module.") else k for k in state["pipeline"]}
+        lacking = {
+            "model entries": sorted(set(pipeline.state_dict()) - saved),
+            "optimiser groups": sorted(set(self.optimizers.optimizers) - set(state["optimizers"])),
+            "schedulers": sorted(set(self.optimizers.schedulers) - set(state.get("schedulers", {})))
+            if self.config.load_scheduler else [],
+        }  # fmt: skip
+        for what, names in lacking.items():
+            if names:
+                CONSOLE.print(
+                    f"[red]{path} has no {what} {', '.join(names[:6])}{' ...' if len(names) > 6 else ''} "
+                    f"({len(names)}): they start from their initial values, not from the checkpoint."
+                )
+        if "rng" in state:
+            set_rng_state(state["rng"])
+        else:
+            CONSOLE.print(f"[yellow]{path} has no random state (written by an older version): the resumed run draws "
+                          "other rays than an uninterrupted one would.")  # fmt: skip
 
     def _guard_optimizer_step(self, optimizers) -> None:
         """Run :func:`check_finite` inside nerfstudio's own ``train_iteration``, between its backward pass and its

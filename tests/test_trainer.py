@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+import random
 from pathlib import Path
 
 import numpy as np
@@ -56,8 +57,9 @@ def test_check_finite_names_the_step_and_the_tensor():
         check_finite(9, {"rgb_loss": torch.tensor(0.5)}, good.named_parameters())
 
 
-def tiny_trainer(tmp_path: Path, log_gradients: bool = False):
-    """poro-nerfacto's registered config on the bundled scene, tiny (this checks the trainer, not quality)."""
+def tiny_trainer(tmp_path: Path, log_gradients: bool = False, **overrides):
+    """poro-nerfacto's registered config on the bundled scene, tiny (this checks the trainer, not quality);
+    ``overrides`` set TrainerConfig fields before setup (e.g. ``load_dir``)."""
     import copy
 
     from nerfstudio.plugins.registry import discover_methods
@@ -74,6 +76,8 @@ def tiny_trainer(tmp_path: Path, log_gradients: bool = False):
     config.pipeline.datamanager.train_num_rays_per_batch = 64
     model = config.pipeline.model
     model.num_levels, model.grid_resolution, model.delta0 = 4, 16, 0.05
+    for key, value in overrides.items():
+        setattr(config, key, value)
     trainer = config.setup(local_rank=0, world_size=1)
     trainer.setup()
     return trainer
@@ -230,3 +234,73 @@ def test_checkpoint_is_durable_before_the_previous_one_is_deleted(tmp_path: Path
     assert tmp_fsync < renamed < dir_fsync < deleted, names
     assert ("fsync", ckpt_dir.parent) in names[renamed:deleted], "the temporary name's folder too"
     assert sorted(p.name for p in ckpt_dir.glob("*.ckpt")) == [new.name]
+
+
+def record_losses(trainer) -> dict:
+    """``{step: {loss term: float}}`` of every training step from here on (wraps the pipeline's loss dict)."""
+    seen: dict = {}
+    compute = trainer.pipeline.get_train_loss_dict
+
+    def recorded(step: int):
+        out = compute(step=step)
+        seen[step] = {k: v.item() for k, v in out[1].items()}
+        return out
+
+    trainer.pipeline.get_train_loss_dict = recorded
+    return seen
+
+
+def assert_same_state(restored, saved, where: str) -> None:
+    """Nested dicts / lists of tensors and numbers are equal, key for key (no key missing on either side)."""
+    if isinstance(saved, dict):
+        assert isinstance(restored, dict) and set(restored) == set(saved), (where, set(saved) ^ set(restored))
+        for key in saved:
+            assert_same_state(restored[key], saved[key], f"{where}.{key}")
+    elif isinstance(saved, (list, tuple)):
+        assert len(restored) == len(saved), where
+        for i, (r, s_) in enumerate(zip(restored, saved)):
+            assert_same_state(r, s_, f"{where}[{i}]")
+    elif isinstance(saved, torch.Tensor):
+        assert torch.equal(torch.as_tensor(restored), saved), where
+    else:
+        assert restored == saved, (where, restored, saved)
+
+
+def test_resume_restores_everything_and_the_next_steps_match_an_uninterrupted_run(tmp_path: Path):
+    """Run A trains steps 0-5 and saves each step; run B, a fresh pipeline, resumes from step 3's checkpoint. B holds
+    exactly the checkpoint's model (every key: nerfstudio's load would fall back to strict=False without a word),
+    occupancy grid, optimiser, scheduler and grad-scaler state, the step and the random streams, and its steps 4
+    and 5 have exactly run A's losses (CPU, same threads: bitwise). Without the random state in the checkpoint
+    step 4 draws other rays and the losses differ."""
+    from nerfstudio.scripts.train import _set_random_seed
+
+    # ns-train seeds Python, numpy and torch from --machine.seed before building anything: the datamanager's image
+    # cache is a random.sample permutation drawn at setup, outside any checkpoint, the same in both runs only so.
+    _set_random_seed(42)
+    a = tiny_trainer(tmp_path / "a")
+    losses_a = record_losses(a)
+    a.train()
+    ckpt = a.checkpoint_dir / "step-000000003.ckpt"
+    state = torch.load(ckpt, map_location="cpu", weights_only=True)
+    assert {"step", "pipeline", "optimizers", "schedulers", "scalers", "rng"} <= set(state)
+
+    _set_random_seed(42)
+    b = tiny_trainer(tmp_path / "b", load_dir=a.checkpoint_dir, load_step=3)
+    b.config.max_num_iterations = 2
+    assert b._start_step == 4
+    model_state = b.pipeline.state_dict()
+    assert set(model_state) == set(state["pipeline"]), set(model_state) ^ set(state["pipeline"])
+    assert any(k.endswith("occupancy_grid.occupancy") for k in model_state), "the grid is part of the state"
+    assert_same_state(dict(model_state), state["pipeline"], "pipeline")
+    assert_same_state({k: o.state_dict() for k, o in b.optimizers.optimizers.items()}, state["optimizers"], "optimizers")
+    assert_same_state({k: s.state_dict() for k, s in b.optimizers.schedulers.items()}, state["schedulers"], "schedulers")
+    assert_same_state(b.grad_scaler.state_dict(), state["scalers"], "scalers")
+    assert torch.equal(torch.get_rng_state(), state["rng"]["torch"])
+    assert list(random.getstate()[1]) == state["rng"]["python"][1]
+    assert np.array_equal(np.random.get_state()[1], state["rng"]["numpy"][1].numpy())
+
+    losses_b = record_losses(b)
+    b.train()
+    assert sorted(losses_b) == [4, 5]
+    for step in (4, 5):
+        assert losses_b[step] == losses_a[step], (step, losses_b[step], losses_a[step])
