@@ -7,8 +7,9 @@ the dataparser is set up, before any image is loaded for training, and raise :cl
 Contract: :func:`check_transforms` reads the JSON and the image *headers* only (PIL reads the size without decoding
 the pixels), so it costs milliseconds per image. It checks what every frame needs (``file_path`` and a 4x4 or 3x4
 ``transform_matrix`` of finite numbers), that each image exists (or a downscaled copy in ``images_2``, ``_4`` or
-``_8``, which nerfstudio-data also reads), and that all images of a file have one size. Where it breaks: per-frame
-``w``/``h`` in the json are not compared with the files (nerfstudio reads those).
+``_8``, which nerfstudio-data also reads), that all images of a file have one size, and that the size the json
+states (``w``/``h`` at the top, which nerfstudio then applies to every frame, else each frame's own) is the image's.
+Where it breaks: a frame read from a downscaled copy is not compared with ``w``/``h`` (nerfstudio rescales those).
 """
 
 from __future__ import annotations
@@ -87,6 +88,7 @@ def check_transforms(path: Path, image_suffix: str = "") -> int:
             "with file_path and transform_matrix (ns-process-data writes it)."
         )
     sizes: dict = {}
+    stated_mismatch: Optional[str] = None
     for index, frame in enumerate(frames):
         if not isinstance(frame, dict) or "file_path" not in frame or "transform_matrix" not in frame:
             raise DataError(f"{path}: frame {index} needs both 'file_path' and 'transform_matrix'; got {str(frame)[:80]}.")
@@ -103,10 +105,34 @@ def check_transforms(path: Path, image_suffix: str = "") -> int:
         except OSError as err:
             raise DataError(f"{path}: frame {index}'s image {image} cannot be read as an image ({err}).") from err
         sizes.setdefault(size, image)
+        if stated_mismatch is None and image == path.parent / (str(frame["file_path"]) + image_suffix):
+            stated_mismatch = _stated_size_mismatch(path, index, data, frame, image, size)
     if len(sizes) > 1:
         listed = ", ".join(f"{w}x{h} ({p.name})" for (w, h), p in list(sizes.items())[:3])
         raise DataError(
             f"{path}: its images have different sizes: {listed}. nerfstudio batches images of one size; resize them "
             "to one size (e.g. re-run ns-process-data) or split the capture."
         )
+    if stated_mismatch is not None:
+        raise DataError(stated_mismatch)
     return len(frames)
+
+
+def _stated_size_mismatch(path: Path, index: int, meta: dict, frame: dict, image: Path, size) -> Optional[str]:
+    """The error message when the json's ``w``/``h`` for this frame (the top-level ones win, as in nerfstudio's
+    parser) are not its image's size, else None. Frames without any ``w``/``h`` (Blender) are not compared."""
+    where = "at the top of the file, which nerfstudio applies to every frame" if "w" in meta or "h" in meta else "in the frame"
+    stated = [meta.get(key, frame.get(key)) for key in ("w", "h")]
+    if all(v is None for v in stated):
+        return None
+    try:
+        w, h = (size[i] if v is None else int(v) for i, v in enumerate(stated))
+    except (TypeError, ValueError):
+        return f"{path}: frame {index}'s 'w'/'h' ({where}) are {stated}, not whole numbers of pixels."
+    if (w, h) == tuple(size):
+        return None
+    return (
+        f"{path}: frame {index} is stated as {w}x{h} ('w'/'h' {where}) but its image {image.name} is "
+        f"{size[0]}x{size[1]}. nerfstudio builds the camera from the json, so its rays would miss the image or cover "
+        "part of it: correct 'w'/'h' (and the intrinsics, if the image was resized) or the image."
+    )

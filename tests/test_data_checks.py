@@ -128,3 +128,23 @@ def test_blender_folder_without_a_split_json(tmp_path: Path):
 
     with pytest.raises(ValueError, match=r"has no transforms_val.json; a Blender-synthetic scene folder needs"):
         PoroBlenderDataParserConfig(data=data).setup().get_dataparser_outputs("val")
+
+
+def test_stated_size_that_is_not_the_image(tmp_path: Path):
+    """A frame's own 'w'/'h' (no top-level ones) that disagree with its image; then top-level ones that disagree
+    with every image (nerfstudio applies those to every frame). The downscaled-copy case is not compared."""
+
+    def per_frame(meta):
+        for frame in meta["frames"]:
+            frame["w"], frame["h"] = meta["w"], meta["h"]
+        del meta["w"], meta["h"]
+        meta["frames"][3]["w"] = 30
+
+    with pytest.raises(DataError, match=r"frame 3 is stated as 30x18 \('w'/'h' in the frame\) but its image "
+                                        r"frame_00003.png is 24x18"):  # fmt: skip
+        parse(edit(tmp_path / "a", per_frame))
+    with pytest.raises(DataError, match=r"frame 0 is stated as 24x20 \('w'/'h' at the top of the file"):
+        parse(edit(tmp_path / "b", lambda meta: meta.update(h=20)))
+    with pytest.raises(DataError, match=r"'w'/'h' \(in the frame\) are \['wide', 18\], not whole numbers"):
+        parse(edit(tmp_path / "c", lambda meta: (per_frame(meta), meta["frames"][0].update(w="wide"))))
+    assert check_transforms(edit(tmp_path / "d", lambda meta: None) / "transforms.json") > 0

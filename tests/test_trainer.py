@@ -304,3 +304,23 @@ def test_resume_restores_everything_and_the_next_steps_match_an_uninterrupted_ru
     assert sorted(losses_b) == [4, 5]
     for step in (4, 5):
         assert losses_b[step] == losses_a[step], (step, losses_b[step], losses_a[step])
+
+
+def test_resume_names_what_the_checkpoint_lacks(tmp_path: Path, capsys):
+    """A checkpoint without one model entry, one optimiser group and the random state (an older or a hand-edited
+    file): nerfstudio loads it with strict=False and says nothing; the trainer names each missing piece."""
+    a = tiny_trainer(tmp_path / "a")
+    a.save_checkpoint(0)
+    path = a.checkpoint_dir / "step-000000000.ckpt"
+    state = torch.load(path, weights_only=True)
+    dropped = next(k for k in state["pipeline"] if k.endswith("occupancy_grid.occupancy"))
+    del state["pipeline"][dropped], state["rng"]
+    group = sorted(state["optimizers"])[0]
+    del state["optimizers"][group]
+    torch.save(state, path)
+    capsys.readouterr()
+    tiny_trainer(tmp_path / "b", load_dir=a.checkpoint_dir)
+    out = " ".join(capsys.readouterr().out.split())
+    assert f"has no model entries {dropped} (1)" in out, out[-2000:]
+    assert f"has no optimiser groups {group} (1)" in out
+    assert "has no random state" in out
