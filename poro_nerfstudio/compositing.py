@@ -15,8 +15,9 @@ Background colours follow nerfstudio's ``RGBRenderer`` (``combine_rgb``, ``get_b
 nerfstudio's ``DepthRenderer(method="expected")``.
 
 Dtypes: float16 and bfloat16 are summed in float32 and rounded back once, at the end (the depth's ``+ 1e-10`` is
-added in float32: in float16 it rounds to 0); float32 and float64 run in their own precision. Everything is pure torch and device-agnostic (no nerfacc CUDA), and nerfstudio is never imported (its
-viewer's background override is read only if nerfstudio is already loaded).
+added in float32: in float16 it rounds to 0); float32 and float64 run in their own precision. Everything is pure
+torch and device-agnostic (no nerfacc CUDA), and nerfstudio is never imported (its viewer's background override is
+read only if nerfstudio is already loaded).
 """
 
 from __future__ import annotations

@@ -157,7 +157,8 @@ class PoroTrainerConfig(TrainerConfig):
     which cures float16 gradient overflow within a few steps; a NaN, or an inf in the forward pass, it never cures."""
 
     def __post_init__(self) -> None:
-        if isinstance(self.max_skipped_steps, bool) or not isinstance(self.max_skipped_steps, int) or self.max_skipped_steps < 1:
+        value = self.max_skipped_steps
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(
                 f"--max-skipped-steps must be an int >= 1 (consecutive steps the grad scaler may skip), got "
                 f"{self.max_skipped_steps!r}; the default is 10."
@@ -336,7 +337,9 @@ class PoroTrainer(Trainer):
                     f"[red]{path} has no {what} {', '.join(names[:6])}{' ...' if len(names) > 6 else ''} "
                     f"({len(names)}): they start from their initial values, not from the checkpoint."
                 )
-        if "rng" in state:
+        if self.world_size > 1:
+            pass  # each rank keeps its own stream (nerfstudio seeds --machine.seed + rank); the file holds rank 0's
+        elif "rng" in state:
             set_rng_state(state["rng"])
         else:
             CONSOLE.print(f"[yellow]{path} has no random state (written by an older version): the resumed run draws "
