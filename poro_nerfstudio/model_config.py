@@ -13,6 +13,9 @@ from nerfstudio.models.base_model import ModelConfig
 
 BACKGROUNDS = ("auto", "white", "black", "random", "last_sample")
 
+FLOAT32_TINY = 1.1754943508222875e-38
+"""``torch.finfo(torch.float32).tiny``: the MLE loss refuses a smaller temperature (``losses._check_temp``)."""
+
 
 def _model_class() -> Type:
     from poro_nerfstudio.model import PoroNerfactoModel  # the model imports this module
@@ -192,8 +195,11 @@ class PoroNerfactoModelConfig(ModelConfig):
             )
         if self.loss not in ("mse", "mle"):
             raise ValueError(f"--pipeline.model.loss must be 'mse' or 'mle', got {self.loss!r}.")
-        if not self.mle_temp > 0:
-            raise ValueError(f"--pipeline.model.mle-temp must be > 0, got {self.mle_temp}; 1 is the exact likelihood.")
+        if not self.mle_temp >= FLOAT32_TINY:
+            raise ValueError(
+                f"--pipeline.model.mle-temp must be >= {FLOAT32_TINY:.3g} (the smallest normal float32, which the loss "
+                f"divides by), got {self.mle_temp}; 1 is the exact likelihood, 0.01 already close to the hard minimum."
+            )
         if not self.mle_s > 0:
             raise ValueError(f"--pipeline.model.mle-s must be > 0, got {self.mle_s}.")
         if not 0 < self.mle_eps < 0.5:

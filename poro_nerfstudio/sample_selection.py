@@ -207,7 +207,8 @@ def _select_in_rounds(fn, positions, ray_indices, num_rays, deltas, delta0, earl
     logits = torch.empty(total, dtype=positions.dtype, device=positions.device)
     features: Optional[Tensor] = None
     evaluated = torch.zeros(total, dtype=torch.bool, device=positions.device)
-    tau_sum = torch.zeros(num_rays, dtype=positions.dtype, device=positions.device)
+    # tau_from_logits returns float32 for half inputs: sum in that (or a wider) type.
+    tau_sum = torch.zeros(num_rays, dtype=torch.promote_types(positions.dtype, torch.float32), device=positions.device)
     alive = counts > 0
     lo, size = 0, first_round
     while True:

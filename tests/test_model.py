@@ -263,8 +263,9 @@ def test_a_checkpoint_from_another_region_is_refused():
         (dict(max_samples_per_ray=-1), "max-samples-per-ray must be >= 0"),
         (dict(init_accumulation=1.0), "init-accumulation must be in"),
         (dict(early_stop_eps=1.0), "early-stop-eps must be in"),
+        (dict(mle_temp=1e-39), "mle-temp must be >= 1.18e-38"),
     ],
-    ids=["near>=far", "focus_margin", "min_weight", "mle_eps", "budget", "init_accumulation", "early_stop"],
+    ids=["near>=far", "focus_margin", "min_weight", "mle_eps", "budget", "init_accumulation", "early_stop", "mle_temp"],
 )
 def test_bad_config_values_fail_when_the_config_is_built(kwargs, message):
     """Before any data is read or any step is taken: the config's own checks, each naming the flag."""

@@ -157,3 +157,16 @@ def test_select_and_evaluate_returns_the_field_at_the_kept_samples(seed, early_s
     assert logits.shape == fresh_logits.shape and features.shape == fresh_features.shape
     torch.testing.assert_close(logits, fresh_logits, rtol=0, atol=1e-6)
     torch.testing.assert_close(features, fresh_features, rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_half_precision_positions_select_the_float32_mask(dtype):
+    """tau_from_logits returns float32 for half logits; the per-ray tau sums must accept it (index_add_ into a half
+    buffer raised) and keep float32's mask up to samples on a threshold."""
+    positions, ray_indices, num_rays, deltas = packed_rays(0)
+    fn, _ = field(3.0, 0)
+    half_fn = lambda x: fn(x.float()).to(dtype)  # noqa: E731
+    mask = select_samples(half_fn, positions.to(dtype), ray_indices, num_rays, deltas.to(dtype), 0.01, 1e-4, 0.0)
+    ref = select_samples(half_fn, positions.to(dtype).float(), ray_indices, num_rays, deltas.to(dtype).float(), 0.01,
+                         1e-4, 0.0)
+    assert (mask != ref).sum().item() <= max(1, ref.numel() // 1000)
