@@ -324,3 +324,56 @@ def expected_depth(
             max=None if far is None else torch.as_tensor(far, dtype=depth.dtype, device=depth.device),
         )
     return torch.clamp(depth, min=near, max=far)
+
+
+def expected_depth_with_background(
+    weights: Float[Tensor, "total_samples"],
+    t_mids: Float[Tensor, "total_samples"],
+    t_far: Float[Tensor, "num_rays 1"],
+    ray_indices: Int[Tensor, "total_samples"],
+    num_rays: int,
+) -> Float[Tensor, "num_rays 1"]:
+    r"""Expected termination distance when a ray that escapes terminates on a background at ``t_far``.
+
+    .. math::
+
+        d_{bg} = \sum_i w_i t_i + \Big(1 - \sum_i w_i\Big)\, t_{far}
+
+    The depth analogue of :func:`composite_rgb` over a background: :func:`expected_depth` divides by the
+    accumulation instead, so an empty ray there gets 0 (clipped to the batch's nearest sample), which tells a
+    TSDF nothing about the empty space it crossed. Here an empty ray reaches ``t_far`` (the far end of its marched
+    interval), so ``ns-export tsdf`` carves it free. Packed samples only; not clipped.
+
+    Example: ``w = [0.5, 0.25]``, ``t = [1, 2]``, ``t_far = 4``: ``0.5 + 0.5 + 0.25 * 4 = 2``.
+    """
+    numerator = accumulate_along_rays(weights, t_mids[..., None], ray_indices, num_rays)
+    accumulation = accumulate_along_rays(weights, None, ray_indices, num_rays)
+    return numerator + (1.0 - accumulation) * t_far.to(numerator.dtype)
+
+
+def rgba_from_composite(
+    rgb: Float[Tensor, "*bs 3"],
+    accumulation: Float[Tensor, "*bs 1"],
+    background: Optional[Float[Tensor, "*bs 3"]],
+) -> Float[Tensor, "*bs 4"]:
+    r"""Straight (un-premultiplied) colour and alpha from a colour composited over a known background.
+
+    .. math::
+
+        c = \operatorname{clip}\Big(\frac{C - (1 - \text{acc})\, c_{bg}}{\max(\text{acc}, 10^{-10})},\ 0,\ 1\Big),
+        \qquad \alpha = \text{acc}
+
+    The inverse of :func:`composite_rgb`; with a black background it is nerfstudio's ``get_rgba_image`` for
+    ``"random"`` (``rgb / acc``). ``background=None`` (not known, e.g. ``"last_sample"``) keeps ``C`` as the colour.
+    The alpha is the accumulation whatever the background: nerfstudio's base model returns alpha 1 for non-random
+    backgrounds, which would make ``ns-export pointcloud`` keep every escaping ray as a point.
+
+    Where it breaks: as ``acc -> 0`` the colour is float rounding divided by ``acc`` (clipped to [0, 1]); such
+    pixels have alpha ~0 anyway. Example: ``C = [1, 0.5, 0.5]`` over white at ``acc = 0.5``: ``[1, 0, 0]``, alpha 0.5.
+    """
+    alpha = accumulation.to(rgb.dtype)
+    if background is None:
+        colour = rgb
+    else:
+        colour = ((rgb - (1.0 - alpha) * background.to(rgb.dtype)) / alpha.clamp(min=1e-10)).clamp(0.0, 1.0)
+    return torch.cat([colour, alpha], dim=-1)

@@ -406,7 +406,14 @@ class HashGridEncoding(nn.Module):
     def get_out_dim(self) -> int:
         return self.num_levels * self.features_per_level
 
-    def forward(self, in_tensor: Float[Tensor, "*bs 3"]) -> Float[Tensor, "*bs out_dim"]:
-        """Encode positions in ``[0, 1]^3`` (clamped); output in the table's dtype."""
+    def forward(
+        self, in_tensor: Float[Tensor, "*bs 3"], position_grad: Optional[bool] = None
+    ) -> Float[Tensor, "*bs out_dim"]:
+        """Encode positions in ``[0, 1]^3`` (clamped); output in the table's dtype.
+
+        ``position_grad`` overrides the module's setting for this call (True: positions that require grad take the
+        autograd path; the field's normals use it outside training).
+        """
         layout_tensors = (self.resolutions, self.multipliers, self.offsets, self.corner_deltas)
-        return _encode(in_tensor, self.table, self.layout, layout_tensors, self.position_grad)
+        allow = self.position_grad if position_grad is None else position_grad
+        return _encode(in_tensor, self.table, self.layout, layout_tensors, allow)

@@ -134,6 +134,24 @@ class PoroField(nn.Module):
         """The porosity logit ``a`` alone."""
         return self.logits_and_features(positions)[0]
 
+    def logit_gradients(self, positions: Float[Tensor, "n 3"]) -> Float[Tensor, "n 3"]:
+        r"""The exact gradient of the porosity logit in world positions, :math:`\nabla_x a(x)`, by autograd.
+
+        Runs autograd whatever the caller's mode (ns-export calls the model under ``no_grad``), through the
+        encoder's autograd path for positions (``HashGridEncoding``'s ``position_grad``); the table and the MLP get
+        no gradient and no graph is left behind. The chain rule runs through the box normalisation and, in unbounded
+        scenes, the contraction. The model's normals use central differences instead by default
+        (:func:`poro_nerfstudio.normals.central_difference_gradients`; ``normals_step = 0`` selects this one).
+
+        Where it breaks: the encoding interpolates trilinearly, so this gradient is piecewise smooth, jumps across
+        the cell faces of every level, and is zero outside the box (positions are clamped onto it).
+        """
+        with torch.enable_grad():
+            x = positions.detach().requires_grad_(True)
+            h = self.mlp_base(self.encoding(self.normalize_positions(x), position_grad=True))
+            (grad,) = torch.autograd.grad(h[..., 0].sum(), x)
+        return grad.detach()
+
     def rho(self, positions: Float[Tensor, "*bs 3"]) -> Float[Tensor, "*bs"]:
         """``rho = sigmoid(a)``: the occupied fraction of a reference step, in [0, 1]. The occupancy grid reads it."""
         return torch.sigmoid(self.logits(positions))

@@ -30,7 +30,7 @@ from nerfstudio.field_components.spatial_distortions import SceneContraction
 from nerfstudio.models.base_model import Model
 from nerfstudio.utils import colormaps
 
-from poro_nerfstudio import compositing, host_memory, losses, regularizers
+from poro_nerfstudio import compositing, host_memory, losses, normals, regularizers
 from poro_nerfstudio.scene import SCENE_BOUNDED_KEY, SCENE_NEAR_KEY, SCENE_REGION_KEY, SCENE_SPREAD_KEY, SURROUND_SPREAD
 from poro_nerfstudio.field import PoroField, initial_logit
 from poro_nerfstudio.geometry import ray_aabb_intersect
@@ -282,7 +282,43 @@ class PoroNerfactoModel(Model):
                 "t_ends": t_ends,
             },
         }
+        if not self.training and self.config.eval_normals:
+            outputs.update(self._export_outputs(rays_o, rays_d, positions, weights, t_mids, ray_indices))
         return outputs
+
+    def _export_outputs(
+        self, rays_o: Tensor, rays_d: Tensor, positions: Tensor, weights: Tensor, t_mids: Tensor, ray_indices: Tensor
+    ) -> Dict[str, Tensor]:
+        """The outputs only exports and displays read (never in training): "normals" from the logit's gradient
+        (:mod:`poro_nerfstudio.normals`; central differences of ``normals_step`` delta0) and
+        "depth_with_background", each escaping ray ending at the far end of the marcher's box
+        (:func:`poro_nerfstudio.compositing.expected_depth_with_background`)."""
+        num_rays = rays_o.shape[0]
+        with torch.no_grad():
+            _, t_exit, hit = ray_aabb_intersect(rays_o, rays_d, self.march_aabb)
+            far = self.config.far_plane
+            t_far = torch.where(hit, t_exit.clamp(min=self.near_plane, max=far), far)
+            depth_bg = compositing.expected_depth_with_background(
+                weights, t_mids, t_far[:, None], ray_indices=ray_indices, num_rays=num_rays
+            )
+        step = self.config.normals_step * self.delta0
+        if step > 0:
+            gradients = lambda x: normals.central_difference_gradients(self.field.logits, x, step)  # noqa: E731
+        else:
+            gradients = self.field.logit_gradients
+        return {
+            "normals": normals.rendered_normals(gradients, positions, weights, ray_indices, num_rays),
+            "depth_with_background": depth_bg,
+        }
+
+    def get_rgba_image(self, outputs: Dict[str, Tensor], output_name: str = "rgb") -> Tensor:
+        """Straight colour and alpha = accumulation (:func:`poro_nerfstudio.compositing.rgba_from_composite`); the
+        base model's reads a ``renderer_rgb`` this model does not have, and gives alpha 1 on a white background."""
+        rgb = outputs[output_name]
+        accumulation = outputs[output_name.replace("rgb", "accumulation")]
+        known = self.background_color != "last_sample"  # the last sample's colour is not in the outputs
+        background = self.background(1, rgb.device)[0] if known else None
+        return compositing.rgba_from_composite(rgb, accumulation, background)
 
     def get_metrics_dict(self, outputs, batch) -> Dict[str, Tensor]:
         gt_rgb = compositing.blend_background(batch["image"].to(self.device), outputs["samples"]["background"])

@@ -163,6 +163,16 @@ class PoroNerfactoModelConfig(ModelConfig):
     """Weight of mip-NeRF 360's distortion loss on the composited samples (:mod:`poro_nerfstudio.regularizers`),
     which gathers each ray's weight into a short interval. 0: off. nerfacto uses 0.002; on dtu_scan65 it lowered
     the evaluated samples per ray by ~5% at 100-150 steps, at the same training PSNR (docs/real_captures.md)."""
+    # -- outputs after training
+    eval_normals: bool = True
+    """Outside training, also output "normals" (the porosity logit's gradient composited per ray, in [0, 1];
+    :mod:`poro_nerfstudio.normals`) and "depth_with_background" (escaping rays end at their far bound), which
+    ns-export's pointcloud/poisson and tsdf read. Never computed in training. False: skip the extra autograd pass
+    in ns-eval, ns-render and the viewer (docs/after_training.md has its cost)."""
+    normals_step: float = 4.0
+    """Step of the central differences the normals take of the logit, in units of delta0; 0: the exact (autograd)
+    gradient of the hash grid, which jumps across its cells. On the bundled mic run, the median angle to the
+    rendered depth map's normals was 46 degrees exact, 37 / 31 / 21 / 16 at 0.5 / 1 / 2 / 4 delta0."""
     # -- host
     retain_freed_memory: bool = True
     """Keep freed host memory in the process for the next step instead of returning it to the OS (glibc only; see
@@ -215,5 +225,7 @@ class PoroNerfactoModelConfig(ModelConfig):
             )
         if self.focus_margin is not None and not self.focus_margin > 0:
             raise ValueError(f"--pipeline.model.focus-margin must be > 0 (1: the focus cube itself), got {self.focus_margin}.")
+        if not self.normals_step >= 0:
+            raise ValueError(f"--pipeline.model.normals-step must be >= 0 (0: the exact gradient), got {self.normals_step}.")
         if self.occ_update_every < 1 or self.grid_resolution < 1:
             raise ValueError("--pipeline.model.occ-update-every and --pipeline.model.grid-resolution must be >= 1.")
