@@ -44,7 +44,7 @@ class PoroBlenderDataParserConfig(BlenderDataParserConfig):
 
 
 class PoroBlender(Blender):
-    """nerfstudio's Blender parser with input checks and ``test_every``."""
+    """nerfstudio's Blender parser with input checks, ``test_every`` and float32 intrinsics."""
 
     config: PoroBlenderDataParserConfig
 
@@ -64,6 +64,11 @@ class PoroBlender(Blender):
             )
         check_transforms(transforms, image_suffix=".png")  # Blender's file_path has no extension
         outputs = super()._generate_dataparser_outputs(split)
+        # nerfstudio's parser passes a numpy float64 focal length, so fx and fy come out float64 beside float32 poses;
+        # ns-render spiral then fails in nerfstudio's viewmatrix (torch.cross of float32 and float64).
+        cameras = outputs.cameras
+        for name in ("fx", "fy", "cx", "cy"):
+            setattr(cameras, name, getattr(cameras, name).float())
         if split == "test" and self.config.test_every > 1:
             keep = torch.arange(0, len(outputs.image_filenames), self.config.test_every)
             outputs.image_filenames = [outputs.image_filenames[int(i)] for i in keep]
