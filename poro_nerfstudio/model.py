@@ -283,31 +283,32 @@ class PoroNerfactoModel(Model):
             },
         }
         if not self.training and self.config.eval_normals:
-            outputs.update(self._export_outputs(rays_o, rays_d, positions, weights, t_mids, ray_indices))
+            outputs.update(self._export_outputs(rays_o, rays_d, weights, t_mids, ray_indices))
         return outputs
 
     def _export_outputs(
-        self, rays_o: Tensor, rays_d: Tensor, positions: Tensor, weights: Tensor, t_mids: Tensor, ray_indices: Tensor
+        self, rays_o: Tensor, rays_d: Tensor, weights: Tensor, t_mids: Tensor, ray_indices: Tensor
     ) -> Dict[str, Tensor]:
-        """The outputs only exports and displays read (never in training): "normals" from the logit's gradient
-        (:mod:`poro_nerfstudio.normals`; central differences of ``normals_step`` delta0) and
-        "depth_with_background", each escaping ray ending at the far end of the marcher's box
-        (:func:`poro_nerfstudio.compositing.expected_depth_with_background`)."""
+        """The outputs only exports and displays read (never in training): "normals", the logit's outward gradient
+        at each ray's expected termination point (:mod:`poro_nerfstudio.normals`; central differences of
+        ``normals_step`` delta0), and "depth_with_background", each escaping ray ending at the far end of the
+        marcher's box (:func:`poro_nerfstudio.compositing.expected_depth_with_background`)."""
         num_rays = rays_o.shape[0]
         with torch.no_grad():
             _, t_exit, hit = ray_aabb_intersect(rays_o, rays_d, self.march_aabb)
             far = self.config.far_plane
             t_far = torch.where(hit, t_exit.clamp(min=self.near_plane, max=far), far)
-            depth_bg = compositing.expected_depth_with_background(
-                weights, t_mids, t_far[:, None], ray_indices=ray_indices, num_rays=num_rays
-            )
+            packed = dict(ray_indices=ray_indices, num_rays=num_rays)
+            depth_bg = compositing.expected_depth_with_background(weights, t_mids, t_far[:, None], **packed)
+            depth = compositing.expected_depth(weights, t_mids, near=0.0, **packed)  # unclipped at the far end
+            accumulation = compositing.accumulate_along_rays(weights, None, **packed)
         step = self.config.normals_step * self.delta0
         if step > 0:
             gradients = lambda x: normals.central_difference_gradients(self.field.logits, x, step)  # noqa: E731
         else:
             gradients = self.field.logit_gradients
         return {
-            "normals": normals.rendered_normals(gradients, positions, weights, ray_indices, num_rays),
+            "normals": normals.surface_normals(gradients, rays_o, rays_d, depth, accumulation),
             "depth_with_background": depth_bg,
         }
 

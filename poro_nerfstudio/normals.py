@@ -1,30 +1,32 @@
-r"""Surface normals of the porosity field: per sample from the logit's gradient, per ray composited by the weights.
+r"""Surface normals of the porosity field: the logit's outward gradient where each ray is expected to end.
 
 .. math::
 
-    n_i = -\frac{\nabla_x a(x_i)}{\lVert \nabla_x a(x_i) \rVert}, \qquad
-    N_r = \frac{\sum_{i \in r} w_i n_i}{\lVert \sum_{i \in r} w_i n_i \rVert + 10^{-10}}, \qquad
+    x^*_r = o_r + d_r\, \frac{\sum_{i \in r} w_i t_i}{\sum_{i \in r} w_i}, \qquad
+    N_r = -\frac{\nabla_x a(x^*_r)}{\lVert \nabla_x a(x^*_r) \rVert + 10^{-10}}, \qquad
     \text{output} = \frac{N_r + 1}{2} \in [0, 1]^3
 
 The logit ``a`` grows into matter (``rho = sigmoid(a)`` is the occupied fraction), so ``-grad a`` points out of the
 surface, as nerfacto's normals (``-grad sigma``) do; a monotone map of ``a`` (``sigma = softplus(a) / delta0``) has
-the same direction of gradient, so the normal is the one nerfacto would take from the equivalent density. The last
-step is nerfstudio's ``NormalsShader``: ``ns-export pointcloud`` / ``poisson`` read ``outputs["normals"]`` in
-``[0, 1]`` and map it back with ``2 n - 1``; ``ns-render`` shows it as an image.
+the same direction of gradient. The last step is nerfstudio's ``NormalsShader``: ``ns-export pointcloud`` /
+``poisson`` read ``outputs["normals"]`` in ``[0, 1]`` and map it back with ``2 n - 1``, at the point
+``o + d * depth`` that is ``x*`` itself; ``ns-render`` shows it as an image.
 
 Why the field's gradient and not the depth image's: ``ns-export`` evaluates scattered training rays from the pixel
 sampler, not whole images, so neighbouring pixels (whose back-projected points a depth normal is the cross product
-of) are not at hand there; the gradient is defined per ray. The model takes it by central differences over a few
-``delta0`` (:func:`central_difference_gradients`, ``normals_step``): six no-grad evaluations of the rho head per
-surviving sample, so it computes normals only outside training (``eval_normals``).
+of) are not at hand there. Why at ``x*`` and not composited over the samples (nerfacto's ``NormalsRenderer``): the
+gradient is taken by central differences over a few ``delta0`` (:func:`central_difference_gradients`,
+``normals_step``), six no-grad evaluations of the rho head per point; once per ray instead of once per sample made
+whole-image rendering with normals 2.5x -> CHEAPER_RATIO the cost without them on the bundled mic run
+(docs/after_training.md), and on an opaque surface both are the normal there. Computed only outside training
+(``eval_normals``).
 
-Where it breaks: a sample where the gradient vanishes (flat field, outside the box) contributes a zero normal; a ray
-whose weighted sum vanishes (no samples, or opposite normals cancelling) gets ``N = 0``, shown as ``0.5`` grey.
-The hash grid's exact gradient is discontinuous across cell faces, so exact single-sample normals are
-noisy; central differences average the gradient over ``2 h``, which also rounds edges thinner than that.
+Where it breaks: a ray with accumulation below ``min_accumulation`` gets ``N = 0``, shown as ``0.5`` grey. A ray
+that ends partly on two surfaces has ``x*`` between them, where the field's gradient may be small or another
+surface's. The hash grid's exact gradient is discontinuous across cell faces; central differences average it over
+``2 h``, which also rounds edges thinner than that.
 
-Example: two samples of one ray with ``w = [0.75, 0.25]``, normals ``[0, 0, 1]`` and ``[1, 0, 0]``: the sum is
-``[0.25, 0, 0.75]``, ``N = [0.316, 0, 0.949]``, output ``[0.658, 0.5, 0.974]``.
+Example: a gradient ``(0, 0, -2)`` at ``x*`` gives ``N = (0, 0, 1)`` and the output ``(0.5, 0.5, 1)``.
 """
 
 from __future__ import annotations
@@ -32,10 +34,8 @@ from __future__ import annotations
 from typing import Callable
 
 import torch
-from jaxtyping import Float, Int
+from jaxtyping import Float
 from torch import Tensor
-
-from poro_nerfstudio.compositing import accumulate_along_rays
 
 NORMALIZE_EPS = 1e-10  # nerfstudio's safe_normalize: a zero vector stays zero instead of becoming NaN
 
@@ -74,46 +74,24 @@ def normals_from_logit_gradients(gradients: Float[Tensor, "*bs 3"]) -> Float[Ten
     return -gradients / (gradients.norm(dim=-1, keepdim=True) + NORMALIZE_EPS)
 
 
-def composite_normals(
-    weights: Float[Tensor, "total_samples"],
-    normals: Float[Tensor, "total_samples 3"],
-    ray_indices: Int[Tensor, "total_samples"],
-    num_rays: int,
-) -> Float[Tensor, "num_rays 3"]:
-    """Each ray's weighted sum of sample normals, normalised (nerfstudio's ``NormalsRenderer``, packed samples)."""
-    summed = accumulate_along_rays(weights, normals, ray_indices=ray_indices, num_rays=num_rays)
-    return summed / (summed.norm(dim=-1, keepdim=True) + NORMALIZE_EPS)
-
-
-def reference_composite_normals(
-    weights: Float[Tensor, "total_samples"],
-    normals: Float[Tensor, "total_samples 3"],
-    ray_indices: Int[Tensor, "total_samples"],
-    num_rays: int,
-) -> Float[Tensor, "num_rays 3"]:
-    """:func:`composite_normals` as a float64 loop over rays: the twin the tests compare with."""
-    out = torch.zeros(num_rays, 3, dtype=torch.float64)
-    for r in range(num_rays):
-        mine = ray_indices == r
-        total = (weights[mine].double()[:, None] * normals[mine].double()).sum(dim=0)
-        norm = float(total.norm())
-        out[r] = total / (norm + NORMALIZE_EPS)
-    return out
-
-
-def rendered_normals(
+def surface_normals(
     logit_gradients: Callable[[Tensor], Tensor],
-    positions: Float[Tensor, "total_samples 3"],
-    weights: Float[Tensor, "total_samples"],
-    ray_indices: Int[Tensor, "total_samples"],
-    num_rays: int,
+    rays_o: Float[Tensor, "num_rays 3"],
+    rays_d: Float[Tensor, "num_rays 3"],
+    depth: Float[Tensor, "num_rays 1"],
+    accumulation: Float[Tensor, "num_rays 1"],
+    min_accumulation: float = 1e-3,
 ) -> Float[Tensor, "num_rays 3"]:
-    """The ``"normals"`` output: composited outward normals mapped to ``[0, 1]`` (nerfstudio's convention).
+    """The ``"normals"`` output: outward unit normals at each ray's expected termination point, mapped to [0, 1].
 
-    ``logit_gradients`` maps positions to gradients of the logit: :func:`central_difference_gradients` of the
-    field's logits, or the exact :meth:`~poro_nerfstudio.field.PoroField.logit_gradients`. No gradient flows
-    to the weights (the output is for export and display, not for a loss).
+    ``depth`` is the expected depth along ``rays_d`` (``sum w t / sum w``); ``logit_gradients`` maps points to
+    gradients of the logit: :func:`central_difference_gradients` of the field's logits, or the exact
+    :meth:`~poro_nerfstudio.field.PoroField.logit_gradients`. Rays with ``accumulation <= min_accumulation``
+    (1e-3: the gradient there would be of empty space) get the zero normal, 0.5 grey. No gradient flows.
     """
-    normals = normals_from_logit_gradients(logit_gradients(positions))
-    per_ray = composite_normals(weights.detach(), normals, ray_indices, num_rays)
-    return ((per_ray + 1.0) / 2.0).clamp(0.0, 1.0)
+    hit = accumulation[:, 0] > min_accumulation
+    normals = torch.zeros_like(rays_o)
+    points = rays_o[hit] + rays_d[hit] * depth[hit].detach()
+    if points.shape[0] > 0:
+        normals[hit] = normals_from_logit_gradients(logit_gradients(points)).to(normals.dtype)
+    return ((normals + 1.0) / 2.0).clamp(0.0, 1.0)

@@ -55,5 +55,5 @@ def test_camera_path_json_reads_back_through_nerfstudio():
     path = camera_path_dict(poses, fy=120.0, width=160, height=100, seconds=2.0)
     cameras = get_path_from_json(path)
     torch.testing.assert_close(cameras.camera_to_worlds, poses, rtol=0, atol=1e-6)
-    torch.testing.assert_close(cameras.fy[:, 0], torch.full((5,), 120.0), rtol=1e-6, atol=0)
+    torch.testing.assert_close(cameras.fy[:, 0].float(), torch.full((5,), 120.0), rtol=1e-6, atol=0)  # float64 there
     assert int(cameras.width[0]) == 160 and int(cameras.height[0]) == 100 and path["fps"] == 2.5

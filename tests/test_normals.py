@@ -13,27 +13,25 @@ from test_model import BOX, DELTA0, BallField, camera_rays, make_model, render
 
 from poro_nerfstudio.compositing import composite_rgb, expected_depth_with_background, rgba_from_composite
 from poro_nerfstudio.field import PoroField
-from poro_nerfstudio.normals import (
-    central_difference_gradients,
-    composite_normals,
-    normals_from_logit_gradients,
-    reference_composite_normals,
-    rendered_normals,
-)
+from poro_nerfstudio.normals import central_difference_gradients, surface_normals
 
 # ----------------------------------------------------------------------------------------------------------------
 # tier 1: worked examples
 
 
 def test_worked_example_normals():
-    # w = [0.75, 0.25], normals z and x: sum [0.25, 0, 0.75], |sum| = 0.7906, N = [0.316, 0, 0.949];
-    # the output (N + 1) / 2 = [0.658, 0.5, 0.974].
-    weights = torch.tensor([0.75, 0.25])
-    grads = torch.tensor([[0.0, 0.0, -2.0], [-5.0, 0.0, 0.0]])  # normals are -grad / |grad|: z and x
-    ray_indices = torch.tensor([0, 0])
-    out = rendered_normals(lambda x: grads, torch.zeros(2, 3), weights, ray_indices, 2)
-    torch.testing.assert_close(out[0], torch.tensor([0.6581, 0.5, 0.9743]), atol=1e-4, rtol=0)
-    torch.testing.assert_close(out[1], torch.tensor([0.5, 0.5, 0.5]))  # a ray with no samples: N = 0, grey
+    # Ray 0 ends at depth 2 along x from the origin, where the gradient is (0, 0, -2): N = (0, 0, 1), output
+    # (0.5, 0.5, 1). Ray 1 has accumulation 1e-4 (below 1e-3): N = 0, output grey.
+    seen = []
+
+    def gradients(points):
+        seen.append(points)
+        return torch.tensor([[0.0, 0.0, -2.0]]).expand(points.shape[0], 3)
+
+    rays_o, rays_d = torch.zeros(2, 3), torch.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    out = surface_normals(gradients, rays_o, rays_d, torch.tensor([[2.0], [3.0]]), torch.tensor([[0.9], [1e-4]]))
+    torch.testing.assert_close(out, torch.tensor([[0.5, 0.5, 1.0], [0.5, 0.5, 0.5]]))
+    torch.testing.assert_close(torch.cat(seen), torch.tensor([[2.0, 0.0, 0.0]]))  # only ray 0, at o + d * depth
 
 
 def test_worked_example_central_differences():
@@ -57,20 +55,6 @@ def test_worked_example_depth_with_background_and_rgba():
 
 # ----------------------------------------------------------------------------------------------------------------
 # tier 2: float64 references
-
-
-def test_composite_normals_matches_the_loop_over_rays():
-    torch.manual_seed(0)
-    num_rays, total = 7, 40
-    ray_indices = torch.sort(torch.randint(0, num_rays - 1, (total,)))[0]  # the last ray has no samples
-    weights = torch.rand(total, dtype=torch.float64) * 0.2
-    normals = normals_from_logit_gradients(torch.randn(total, 3, dtype=torch.float64))
-    out = composite_normals(weights, normals, ray_indices, num_rays)
-    # Both are the same sums in float64; the tolerance is a few roundings of sums of 40 terms.
-    torch.testing.assert_close(out, reference_composite_normals(weights, normals, ray_indices, num_rays), rtol=0, atol=1e-12)
-    assert torch.all(out[-1] == 0)
-    norms = out[:-1].norm(dim=-1)
-    torch.testing.assert_close(norms, torch.ones_like(norms), rtol=0, atol=1e-9)
 
 
 def test_exact_gradient_of_the_hash_field_matches_finite_differences_in_float64():
@@ -119,8 +103,8 @@ def test_model_normals_on_a_ball_point_out_of_it(normals_step: float):
     points = rays.origins + rays.directions * out["depth"]
     truth = points - ball.centre  # the ball's outward normal at the expected termination point
     angles = _angles_deg(out["normals"] * 2 - 1, truth)[hit]
-    # The shell is ~0.02 thick (4.6 / k), the probes +-0.04 apart: the composited normal is radial to within the
-    # spread of the shell's samples around the expected point; inward normals (a sign slip) would be ~180 degrees.
+    # The gradient of k (r0 - |x - c|) is radial everywhere, so at the expected termination point the normal is the
+    # ball's there, up to O(h^2) of central differences; inward normals (a sign slip) would be 180 degrees.
     assert float(angles.max()) < 3.0, angles.max()
 
 
@@ -134,7 +118,7 @@ def test_normals_and_depth_with_background_are_never_computed_in_training(monkey
     ball = BallField()
     model = make_model(ball, skip_empty_space=False)
     ball.logit_gradients = must_not_run
-    for module, name in ((normals_module, "central_difference_gradients"), (normals_module, "rendered_normals"),
+    for module, name in ((normals_module, "central_difference_gradients"), (normals_module, "surface_normals"),
                          (compositing, "expected_depth_with_background")):  # fmt: skip
         monkeypatch.setattr(module, name, must_not_run)
     out = render(model, camera_rays(8), training=True)
