@@ -112,7 +112,7 @@ def test_render_spiral_writes_a_video(trained: Path):
 def test_render_interpolate_writes_a_video(trained: Path):
     out = trained.parent / "interpolate.mp4"
     run([str(BIN / "ns-render"), "interpolate", "--load-config", str(trained), "--output-path", str(out),
-         "--interpolation-steps", "1", "--pose-source", "eval", "--frame-rate", "8", "--downscale-factor", "4"],
+         "--interpolation-steps", "1", "--pose-source", "eval", "--frame-rate", "8", "--downscale-factor", "2"],
         cwd=trained.parent)  # fmt: skip
     assert video_frames(out) >= 24, "a frame per eval pose"
 

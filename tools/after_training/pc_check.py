@@ -1,0 +1,12 @@
+import sys, numpy as np, open3d as o3d
+pcd = o3d.io.read_point_cloud(sys.argv[1])
+p = np.asarray(pcd.points); n = np.asarray(pcd.normals); c = np.asarray(pcd.colors)
+print("points", p.shape, "min", p.min(0).round(3), "max", p.max(0).round(3), "has normals", pcd.has_normals())
+print("normal norms", np.percentile(np.linalg.norm(n, axis=1), [1, 50, 99]).round(4))
+est = o3d.geometry.PointCloud(pcd.points)
+est.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=30))
+m = np.asarray(est.normals)
+cos = np.abs((n * m).sum(1))
+ang = np.degrees(np.arccos(np.clip(cos, 0, 1)))
+print("angle to open3d PCA normals (sign-free): median %.1f deg, p90 %.1f, frac<30deg %.3f" % (np.median(ang), np.percentile(ang, 90), (ang < 30).mean()))
+print("colours mean", c.mean(0).round(3))
