@@ -16,10 +16,10 @@ Why the field's gradient and not the depth image's: ``ns-export`` evaluates scat
 sampler, not whole images, so neighbouring pixels (whose back-projected points a depth normal is the cross product
 of) are not at hand there. Why at ``x*`` and not composited over the samples (nerfacto's ``NormalsRenderer``): the
 gradient is taken by central differences over a few ``delta0`` (:func:`central_difference_gradients`,
-``normals_step``), six no-grad evaluations of the rho head per point; once per ray instead of once per sample made
-whole-image rendering with normals 2.5x -> CHEAPER_RATIO the cost without them on the bundled mic run
-(docs/after_training.md), and on an opaque surface both are the normal there. Computed only outside training
-(``eval_normals``).
+``normals_step``), six no-grad evaluations of the rho head per point, so once per ray costs a few times less than
+once per sample (composited per sample, whole-image rendering took 2.5x as long as without normals on the bundled
+mic run; docs/after_training.md), and on an opaque surface both give the normal there. Computed only outside
+training (``eval_normals``).
 
 Where it breaks: a ray with accumulation below ``min_accumulation`` gets ``N = 0``, shown as ``0.5`` grey. A ray
 that ends partly on two surfaces has ``x*`` between them, where the field's gradient may be small or another
