@@ -169,6 +169,7 @@ def test_per_scene_defaults(bounded):
         else dict(background_color="random", min_weight=1e-3, distortion_loss_mult=0.0, cone_angle=1 / 256, levels=4)
     )
     assert model.max_samples_per_ray == (0 if bounded else 48)
+    assert model.eval_normals == bounded  # export outputs: off where whole-image renders are the slow part
     got = dict(background_color=model.background_color, min_weight=model.min_weight,
                distortion_loss_mult=model.config.distortion_loss_mult, cone_angle=model.cone_angle,
                levels=model.occupancy_grid.levels)  # fmt: skip
