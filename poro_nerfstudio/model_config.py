@@ -43,6 +43,7 @@ class PoroNerfactoModelConfig(ModelConfig):
     ``background_color``              white                random                horns, 300 s: +1.4 dB over white
     ``min_weight``                    0                    1e-3                  nerfacc's ``alpha_thre``'s role
     ``max_samples_per_ray``           0 (no budget)        48                    horns: 10 s per step without it
+    ``eval_normals`` (exports)        on                   off                   render cost (docs/after_training.md)
     ================================  ===================  ====================  ==========================================
 
     The training length follows the data too (``PoroTrainerConfig.train_epochs``).
@@ -166,6 +167,18 @@ class PoroNerfactoModelConfig(ModelConfig):
     """Weight of mip-NeRF 360's distortion loss on the composited samples (:mod:`poro_nerfstudio.regularizers`),
     which gathers each ray's weight into a short interval. 0: off. nerfacto uses 0.002; on dtu_scan65 it lowered
     the evaluated samples per ray by ~5% at 100-150 steps, at the same training PSNR (docs/real_captures.md)."""
+    # -- outputs after training
+    eval_normals: Optional[bool] = None
+    """Outside training, also output "normals" (the porosity logit's gradient at each ray's expected termination
+    point, in [0, 1]; :mod:`poro_nerfstudio.normals`) and "depth_with_background" (escaping rays end at their far
+    bound), which ns-export's pointcloud/poisson and tsdf read. Never computed in training. None: on for bounded
+    scenes, off for unbounded ones, whose whole-image renders (ns-eval, ns-render, the viewer) are the slow part
+    (six extra rho evaluations per opaque ray; docs/after_training.md has the cost). ``True`` at training time (or
+    ``eval_normals: true`` in a run's config.yml) turns them on for a real capture."""
+    normals_step: float = 4.0
+    """Step of the central differences the normals take of the logit, in units of delta0; 0: the exact (autograd)
+    gradient of the hash grid, which jumps across its cells. On the bundled mic run, the median angle to the
+    rendered depth map's normals was 46 degrees exact, 37 / 31 / 21 / 16 at 0.5 / 1 / 2 / 4 delta0."""
     # -- host
     retain_freed_memory: bool = True
     """Keep freed host memory in the process for the next step instead of returning it to the OS (glibc only; see
@@ -221,5 +234,7 @@ class PoroNerfactoModelConfig(ModelConfig):
             )
         if self.focus_margin is not None and not self.focus_margin > 0:
             raise ValueError(f"--pipeline.model.focus-margin must be > 0 (1: the focus cube itself), got {self.focus_margin}.")
+        if not self.normals_step >= 0:
+            raise ValueError(f"--pipeline.model.normals-step must be >= 0 (0: the exact gradient), got {self.normals_step}.")
         if self.occ_update_every < 1 or self.grid_resolution < 1:
             raise ValueError("--pipeline.model.occ-update-every and --pipeline.model.grid-resolution must be >= 1.")
