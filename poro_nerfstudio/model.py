@@ -128,6 +128,7 @@ class PoroNerfactoModel(Model):
         self.min_weight = self._per_scene(cfg.min_weight, 0.0, 1e-3)
         self.max_samples_per_ray = self._per_scene(cfg.max_samples_per_ray, 0, 48)
         self.eval_normals = self._per_scene(cfg.eval_normals, True, False)
+        self.max_res = self._per_scene(cfg.max_res, 1024, 512)
         use_appearance = cfg.use_appearance_embedding
         camera_mode = cfg.camera_optimizer_mode
         if camera_mode == "auto":
@@ -141,7 +142,7 @@ class PoroNerfactoModel(Model):
             features_per_level=cfg.features_per_level,
             log2_hashmap_size=cfg.log2_hashmap_size,
             min_res=cfg.min_res,
-            max_res=cfg.max_res,
+            max_res=self.max_res,
             hidden_dim=cfg.hidden_dim,
             geo_feat_dim=cfg.geo_feat_dim,
             num_layers_color=cfg.num_layers_color,

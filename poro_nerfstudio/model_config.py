@@ -44,6 +44,7 @@ class PoroNerfactoModelConfig(ModelConfig):
     ``min_weight``                    0                    1e-3                  nerfacc's ``alpha_thre``'s role
     ``max_samples_per_ray``           0 (no budget)        48                    horns: 10 s per step without it
     ``eval_normals`` (exports)        on                   off                   render cost (docs/after_training.md)
+    ``max_res`` (hash grid)           1024                 512                   dtu_scan65 +2.3 dB, horns +0.1 at 300 s
     ================================  ===================  ====================  ==========================================
 
     The training length follows the data too (``PoroTrainerConfig.train_epochs``).
@@ -96,8 +97,10 @@ class PoroNerfactoModelConfig(ModelConfig):
     table is a fixed cost per iteration, and 2^17 rows per level suffice for 200-400 px bounded scenes."""
     min_res: int = 16
     """Coarsest grid resolution."""
-    max_res: int = 1024
-    """Finest grid resolution. Bounded 200-400 px scenes need no more than about 2x the image size."""
+    max_res: Optional[int] = None
+    """Finest grid resolution; None: per scene (the table above). Bounded 200-400 px scenes need no more than about
+    2x the image size (1024). Unbounded: 512, which generalised better to the test views of both real captures at
+    equal training time (``python -m benchmarks.variants real``, docs/real_captures.md)."""
     hidden_dim: int = 64
     """Width of the rho MLP's hidden layer. 64 and ``hidden_dim_color`` 64, measured against 32 and 32 at equal training
     time (``benchmarks/variants.py widths``): 32 is ahead at 2-5 minutes on lego_200, behind by 0.3-0.6 dB at 5-10

@@ -170,6 +170,7 @@ def test_per_scene_defaults(bounded):
     )
     assert model.max_samples_per_ray == (0 if bounded else 48)
     assert model.eval_normals == bounded  # export outputs: off where whole-image renders are the slow part
+    assert model.field.encoding.max_res == (1024 if bounded else 512)
     got = dict(background_color=model.background_color, min_weight=model.min_weight,
                distortion_loss_mult=model.config.distortion_loss_mult, cone_angle=model.cone_angle,
                levels=model.occupancy_grid.levels)  # fmt: skip
