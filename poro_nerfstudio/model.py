@@ -38,6 +38,7 @@ from poro_nerfstudio.geometry import ray_aabb_intersect
 from poro_nerfstudio.marching import march_rays
 from poro_nerfstudio.model_config import PoroNerfactoModelConfig
 from poro_nerfstudio.occupancy import OccupancyGrid
+from poro_nerfstudio.packed_samples import PackedSamples
 from poro_nerfstudio.sample_selection import select_and_evaluate, select_samples, thin_samples
 from poro_nerfstudio.transmittance import weights_from_logits_packed
 
@@ -49,50 +50,6 @@ def lpips_weights_available() -> bool:
     """Whether torchvision's AlexNet weights, which torchmetrics' LPIPS needs, are already on this machine."""
     checkpoints = Path(torch.hub.get_dir()) / "checkpoints"
     return any(checkpoints.glob("alexnet-owt-*.pth"))
-
-
-class PackedSamples:
-    """Packed samples of a batch of rays, sorted by ray (nerfacc's layout), and the rays they lie on.
-
-    ``t_mids`` are the sample points' distances along their rays (by default the midpoints of ``[t_starts, t_ends]``;
-    a thinned run keeps its representative's midpoint), ``deltas`` the step lengths the renderer integrates with.
-    ``marched_ray_indices`` are those of every marched sample, before thinning and termination (for diagnostics).
-    """
-
-    def __init__(self, rays_o: Tensor, rays_d: Tensor, ray_indices: Tensor, t_starts: Tensor, t_ends: Tensor,
-                 deltas: Tensor, t_mids: Optional[Tensor] = None, marched_ray_indices: Optional[Tensor] = None) -> None:
-        self.rays_o, self.rays_d = rays_o, rays_d
-        self.ray_indices, self.t_starts, self.t_ends, self.deltas = ray_indices, t_starts, t_ends, deltas
-        self.t_mids = (t_starts + t_ends) / 2 if t_mids is None else t_mids
-        self.marched_ray_indices = ray_indices if marched_ray_indices is None else marched_ray_indices
-        self._positions: Optional[Tensor] = None
-
-    @property
-    def positions(self) -> Tensor:
-        """``o + t_mid d`` per sample (computed on first use: the marched samples of a thinned batch never need it)."""
-        if self._positions is None:
-            with torch.no_grad():
-                self._positions = self.rays_o[self.ray_indices] + self.rays_d[self.ray_indices] * self.t_mids[:, None]
-        return self._positions
-
-    @property
-    def num_rays(self) -> int:
-        return self.rays_o.shape[0]
-
-    @property
-    def num_marched(self) -> int:
-        return self.marched_ray_indices.shape[0]
-
-    def subset(self, keep: Optional[Tensor]) -> "PackedSamples":
-        """The samples where ``keep`` (a bool mask) is True; all of them for None."""
-        if keep is None:
-            return self
-        out = PackedSamples.__new__(PackedSamples)
-        out.rays_o, out.rays_d, out.marched_ray_indices = self.rays_o, self.rays_d, self.marched_ray_indices
-        for name in ("ray_indices", "t_starts", "t_ends", "deltas", "t_mids"):
-            setattr(out, name, getattr(self, name)[keep])
-        out._positions = None if self._positions is None else self._positions[keep]
-        return out
 
 
 class PoroNerfactoModel(Model):
@@ -259,7 +216,7 @@ class PoroNerfactoModel(Model):
         return outputs
 
     @torch.no_grad()
-    def _march(self, rays_o: Tensor, rays_d: Tensor) -> "PackedSamples":
+    def _march(self, rays_o: Tensor, rays_d: Tensor) -> PackedSamples:
         """Steps 1-2: the marched samples in occupied cells (jittered in training), thinned to the per-ray budget."""
         num_rays = rays_o.shape[0]
         t_min, t_max, hit = ray_aabb_intersect(rays_o, rays_d, self.march_aabb)
@@ -280,7 +237,7 @@ class PoroNerfactoModel(Model):
         return PackedSamples(rays_o, rays_d, ray_indices[rep], t_starts, t_ends, deltas, marched.t_mids[rep],
                              marched_ray_indices=ray_indices)
 
-    def _select_and_evaluate(self, samples: "PackedSamples") -> Tuple["PackedSamples", Tensor, Tensor]:
+    def _select_and_evaluate(self, samples: PackedSamples) -> Tuple[PackedSamples, Tensor, Tensor]:
         """Steps 3-4: early termination by a no-grad pass in rounds, then the field at the survivors: evaluated again
         with autograd when it is on (training), the pass's own outputs when it is off (rendering)."""
         criteria = dict(early_stop_eps=self.config.early_stop_eps, min_weight=self.min_weight)
@@ -292,7 +249,7 @@ class PoroNerfactoModel(Model):
         logits, geo_features = self.field.logits_and_features(samples.positions)
         return samples, logits, geo_features
 
-    def _composite(self, samples: "PackedSamples", logits: Tensor, colour_logits: Tensor) -> Dict[str, Tensor | dict]:
+    def _composite(self, samples: PackedSamples, logits: Tensor, colour_logits: Tensor) -> Dict[str, Tensor | dict]:
         """Step 5: weights, colour over the background, accumulation and depth; and the packed tensors the losses
         read (``outputs["samples"]``: a dict, so that whole-image rendering does not try to reshape it)."""
         ray_indices, num_rays = samples.ray_indices, samples.num_rays
@@ -323,7 +280,7 @@ class PoroNerfactoModel(Model):
         }
 
     @torch.no_grad()
-    def _sample_counts(self, marched: "PackedSamples", kept: "PackedSamples", weights: Tensor) -> Dict[str, Tensor]:
+    def _sample_counts(self, marched: PackedSamples, kept: PackedSamples, weights: Tensor) -> Dict[str, Tensor]:
         """Diagnostics per ray: samples marched, evaluated (kept), useful (weight above ``USEFUL_WEIGHT``), and the
         entropy of the termination distribution ``p = w / acc`` (sharper surfaces: lower)."""
         num_rays = kept.num_rays
