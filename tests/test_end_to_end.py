@@ -156,7 +156,7 @@ def test_missing_data_folder_is_a_clear_error(tmp_path: Path):
     [
         ("--pipeline.model.delta0", "0", "delta0 must be a positive step length"),
         ("--pipeline.model.delta0", "-0.01", "delta0 must be a positive step length"),
-        ("--pipeline.model.mle-temp", "0", "mle-temp must be > 0"),
+        ("--pipeline.model.mle-temp", "0", "mle-temp must be >= 1.18e-38"),
     ],
 )
 def test_bad_config_values_are_clear_errors(tmp_path: Path, flag: str, value: str, message: str):
