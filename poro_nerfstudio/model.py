@@ -209,9 +209,10 @@ class PoroNerfactoModel(Model):
             camera_indices[samples.ray_indices] if camera_indices is not None else None,
         )
         outputs = self._composite(samples, logits, colour_logits)
-        outputs.update(self._sample_counts(marched, samples, outputs["samples"]["weights"]))
+        weights, accumulation = outputs["samples"]["weights"], outputs["accumulation"]
+        outputs.update(self._sample_counts(marched, samples, weights, accumulation))
         if not self.training and self.eval_normals:
-            outputs.update(self._export_outputs(rays_o, rays_d, outputs["samples"]["weights"], samples.t_mids,
+            outputs.update(self._export_outputs(rays_o, rays_d, weights, accumulation.detach(), samples.t_mids,
                                                 samples.ray_indices))
         return outputs
 
@@ -280,14 +281,16 @@ class PoroNerfactoModel(Model):
         }
 
     @torch.no_grad()
-    def _sample_counts(self, marched: PackedSamples, kept: PackedSamples, weights: Tensor) -> Dict[str, Tensor]:
+    def _sample_counts(
+        self, marched: PackedSamples, kept: PackedSamples, weights: Tensor, accumulation: Tensor
+    ) -> Dict[str, Tensor]:
         """Diagnostics per ray: samples marched, evaluated (kept), useful (weight above ``USEFUL_WEIGHT``), and the
         entropy of the termination distribution ``p = w / acc`` (sharper surfaces: lower)."""
         num_rays = kept.num_rays
         counted = lambda idx: torch.bincount(idx, minlength=num_rays).to(weights.dtype)[:, None]  # noqa: E731
         w = weights.detach()
         per_ray = lambda v: compositing.accumulate_along_rays(v, None, ray_indices=kept.ray_indices, num_rays=num_rays)  # noqa: E731
-        acc = per_ray(w)
+        acc = accumulation.detach()
         wlogw = per_ray(torch.special.xlogy(w, w))
         entropy = torch.where(acc > 0, torch.log(acc.clamp(min=1e-30)) - wlogw / acc.clamp(min=1e-30), 0.0)
         return {
@@ -298,7 +301,8 @@ class PoroNerfactoModel(Model):
         }
 
     def _export_outputs(
-        self, rays_o: Tensor, rays_d: Tensor, weights: Tensor, t_mids: Tensor, ray_indices: Tensor
+        self, rays_o: Tensor, rays_d: Tensor, weights: Tensor, accumulation: Tensor, t_mids: Tensor,
+        ray_indices: Tensor,
     ) -> Dict[str, Tensor]:
         """The outputs only exports and displays read (never in training): "normals", the logit's outward gradient
         at each ray's expected termination point (:mod:`poro_nerfstudio.normals`; central differences of
@@ -312,7 +316,6 @@ class PoroNerfactoModel(Model):
             packed = dict(ray_indices=ray_indices, num_rays=num_rays)
             depth_bg = compositing.expected_depth_with_background(weights, t_mids, t_far[:, None], **packed)
             depth = compositing.expected_depth(weights, t_mids, near=0.0, **packed)  # unclipped at the far end
-            accumulation = compositing.accumulate_along_rays(weights, None, **packed)
         step = self.config.normals_step * self.delta0
         if step > 0:
             gradients = lambda x: normals.central_difference_gradients(self.field.logits, x, step)  # noqa: E731
