@@ -3,7 +3,9 @@ eval_normals on and off, alternating, 2 repeats each; median seconds per view.""
 import time, statistics, torch
 from pathlib import Path
 from nerfstudio.utils.eval_utils import eval_setup
-_, pipeline, _, _ = eval_setup(Path("/tmp/eco/outputs/mic/poro-nerfacto/main/config.yml"), test_mode="test")
+import os  # noqa: E402
+WORK = Path(os.environ.get("AFTER_TRAINING_WORK", "."))  # the folder the README run and exports were made in
+_, pipeline, _, _ = eval_setup((WORK / "outputs/mic/poro-nerfacto/main/config.yml"), test_mode="test")
 model = pipeline.model
 cams = pipeline.datamanager.eval_dataset.cameras
 times = {True: [], False: []}

@@ -1,5 +1,8 @@
 import sys, numpy as np, open3d as o3d
-pc = np.asarray(o3d.io.read_point_cloud("/tmp/eco/exp_pc/point_cloud.ply").points)
+import os  # noqa: E402
+from pathlib import Path  # noqa: E402
+WORK = Path(os.environ.get("AFTER_TRAINING_WORK", "."))  # the folder the README run and exports were made in
+pc = np.asarray(o3d.io.read_point_cloud(str(WORK / "exp_pc/point_cloud.ply")).points)
 lo, hi = np.percentile(pc, 0.5, axis=0), np.percentile(pc, 99.5, axis=0)
 print("point cloud 0.5-99.5% box", lo.round(2), hi.round(2))
 for f in sys.argv[1:]:

@@ -1,14 +1,16 @@
 """ns-render spiral's steps (nerfstudio 1.1.5 SpiralRender.main) on a stock nerfacto run of the bundled scene, up to
-and including get_spiral_path; the datamanager is the single-process one the benchmark harness uses on CPU."""
+and including get_spiral_path; the datamanager is the single-process one the benchmark harness uses on CPU. Run from
+the repository root with PYTHONPATH=. (it imports benchmarks.methods); AFTER_TRAINING_WORK is the scratch folder."""
 import sys, traceback
 from pathlib import Path
-sys.path.insert(0, "/work/wt-eco")
 from benchmarks.methods import lpips_stubbed
 from nerfstudio.cameras.camera_paths import get_spiral_path
 from nerfstudio.data.datamanagers.base_datamanager import VanillaDataManager
 from nerfstudio.utils.eval_utils import eval_setup
 
 import functools, torch
+import os  # noqa: E402
+WORK = Path(os.environ.get("AFTER_TRAINING_WORK", "."))  # the folder the README run and exports were made in
 torch.load = functools.partial(torch.load, weights_only=False)  # our own checkpoint; stock nerfstudio's hold numpy
 
 def vanilla(config):
@@ -16,7 +18,7 @@ def vanilla(config):
     return config
 
 with lpips_stubbed():
-    _, pipeline, _, _ = eval_setup(Path("/tmp/eco/outputs_nerfacto/ns/nerfacto/run/config.yml"), test_mode="test",
+    _, pipeline, _, _ = eval_setup((WORK / "outputs_nerfacto/ns/nerfacto/run/config.yml"), test_mode="test",
                                    update_config_callback=vanilla)
 print("model:", type(pipeline.model).__name__)
 camera_start, _ = pipeline.datamanager.eval_dataloader.get_camera(image_idx=0)

@@ -4,7 +4,7 @@ from pathlib import Path
 from nerfstudio.utils.eval_utils import eval_setup
 from poro_nerfstudio import normals as N
 torch.manual_seed(0)
-_, pipeline, _, _ = eval_setup(Path("/tmp/eco/outputs/mic/poro-nerfacto/main/config.yml"), test_mode="test")
+_, pipeline, _, _ = eval_setup((WORK / "outputs/mic/poro-nerfacto/main/config.yml"), test_mode="test")
 model = pipeline.model
 cams = pipeline.datamanager.eval_dataset.cameras
 field = model.field
@@ -27,6 +27,8 @@ def capture(lg, positions, weights, ray_indices, num_rays):
     return captured["analytic"][-1]
 N.rendered_normals = capture
 import poro_nerfstudio.model as M
+import os  # noqa: E402
+WORK = Path(os.environ.get("AFTER_TRAINING_WORK", "."))  # the folder the README run and exports were made in
 M.normals.rendered_normals = capture
 res = {k: [] for k in variants}
 for ci in range(0, 25, 5):

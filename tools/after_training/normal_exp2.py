@@ -4,7 +4,9 @@ import torch
 from pathlib import Path
 from nerfstudio.utils.eval_utils import eval_setup
 from poro_nerfstudio.normals import central_difference_gradients, surface_normals
-_, pipeline, _, _ = eval_setup(Path("/tmp/eco/outputs/mic/poro-nerfacto/main/config.yml"), test_mode="test")
+import os  # noqa: E402
+WORK = Path(os.environ.get("AFTER_TRAINING_WORK", "."))  # the folder the README run and exports were made in
+_, pipeline, _, _ = eval_setup((WORK / "outputs/mic/poro-nerfacto/main/config.yml"), test_mode="test")
 model = pipeline.model
 model.config.eval_normals = False
 cams = pipeline.datamanager.eval_dataset.cameras
