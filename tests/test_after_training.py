@@ -1,6 +1,7 @@
 """Tier 4, wiring after training: ns-export (pointcloud, poisson, tsdf), ns-render's camera-path modes (spiral,
-interpolate, camera-path from this package's path writer) and raw float outputs, on one short poro-nerfacto run of
-the bundled scene. docs/after_training.md has the same commands on the README's full run, with their numbers.
+interpolate, camera-path from this package's path writer), raw float outputs and the level-set mesh command
+(poro_nerfstudio.level_set), on one short poro-nerfacto run of the bundled scene. docs/after_training.md has the same
+commands on the README's full run, with their numbers.
 
 The run is long enough (ITERS steps) for the mic to be opaque where it is, so the exports have a surface to find;
 each test names the failure it guards against.
@@ -161,3 +162,35 @@ def test_raw_depth_and_accumulation_are_the_models_floats(trained: Path):
     np.testing.assert_allclose(depth, outputs["depth"].numpy(), rtol=0, atol=1e-4)
     opaque = accumulation[..., 0] > 0.5
     assert opaque.mean() > 0.02 and (depth[opaque] > 2.0).all(), "cameras are ~4 units out; the mic is near 0"
+
+
+def test_level_set_mesh_command_on_the_trained_run(trained: Path):
+    # python -m poro_nerfstudio.level_set: the rho = 0.5 mesh lies on the mic, is coloured by the colour head, and its
+    # silhouette from a test camera overlaps the ground truth's alpha > 0.5 (200 steps: a rough mic, not a precise one).
+    import trimesh
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    from poro_nerfstudio.mesh_silhouette import camera_silhouette, silhouette_iou
+
+    out = trained.parent / "level_set"
+    run([str(BIN / "python"), "-m", "poro_nerfstudio.level_set", "--load-config", str(trained), "--output-dir",
+         str(out), "--resolution", "96"], cwd=trained.parent)  # fmt: skip
+    mesh = trimesh.load(out / "level_set_mesh.ply", process=False)
+    assert len(mesh.faces) > 1000
+    near_mic = ((mesh.vertices > MIC_LO - 0.1) & (mesh.vertices < MIC_HI + 0.1)).all(axis=1).mean()
+    assert near_mic > 0.9, f"{near_mic:.2f} of the vertices near the mic"
+    colours = mesh.visual.vertex_colors[:, :3]
+    assert len(np.unique(colours // 16, axis=0)) > 10, "colours from the colour head, not one constant"
+    _, pipeline, _, _ = eval_setup(trained, test_mode="test")
+    dataset = pipeline.datamanager.eval_dataset
+    from PIL import Image
+
+    alpha = np.asarray(Image.open(dataset.image_filenames[0]).convert("RGBA"))[..., 3] / 255.0
+    iou = silhouette_iou(camera_silhouette(mesh, dataset.cameras, 0), torch.from_numpy(alpha > 0.5))
+    assert iou > 0.6, f"mesh silhouette IoU {iou:.2f} against the ground truth of test view 0"
+
+
+def test_level_set_command_refuses_a_bad_level(trained: Path):
+    proc = subprocess.run([str(BIN / "python"), "-m", "poro_nerfstudio.level_set", "--load-config", str(trained),
+                           "--level", "1.5"], capture_output=True, text=True, cwd=trained.parent)  # fmt: skip
+    assert proc.returncode != 0 and "level must be in (0, 1)" in proc.stderr

@@ -1,0 +1,171 @@
+"""Geometry, measured: the level-set mesh's silhouette IoU on the protocol's test views, beside the renderer's.
+
+For one trained poro-nerfacto run of a Blender scene, on each of the 25 protocol views (r_0, r_8, ..., r_192):
+
+==================  =====================================================================================  ======
+metric              definition                                                                             better
+==================  =====================================================================================  ======
+mesh IoU            IoU of the ``rho = level`` mesh's silhouette (:mod:`poro_nerfstudio.mesh_silhouette`)  higher
+                    and the ground truth's ``alpha > 0.5``
+render IoU          IoU of the render's ``accumulation > 0.5`` and ``alpha > 0.5``                         higher
+silhouette error    ``mean |accumulation - alpha|`` (:mod:`benchmarks.evaluation`)                          lower
+floater mass        ``mean(accumulation where alpha == 0)`` (:mod:`benchmarks.evaluation`)                  lower
+==================  =====================================================================================  ======
+
+The mesh is :func:`poro_nerfstudio.level_set.level_set_mesh` at ``--resolution``; its silhouette is rasterised at
+pixel centres (every projected triangle's bounding box, vectorised in torch), which takes well under a second per
+100x100 view on this CPU, so the renderer's own outputs dominate the time. The mesh IoU scores the geometry alone
+(a surface, no transparency); the renderer's numbers score what the images show.
+
+Usage (trains with ``ns-train`` first when ``--scene`` is given; ``--load-config`` scores an existing run)::
+
+    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.mesh_iou --scene bundled --steps 1000
+    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.mesh_iou --scene lego_200 --steps 1500
+    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.mesh_iou --load-config outputs/.../config.yml
+
+Writes ``--out-dir``/``mesh_iou_<name>.md`` (the header facts, the summary, the per-view table) and prints it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence
+
+import torch
+
+from benchmarks import provenance
+from benchmarks.cli import DEFAULT_DATA_ROOT, DEFAULT_RESULTS_DIR, quiet_warnings
+from benchmarks.evaluation import load_ground_truth, view_metrics
+from benchmarks.files import write_text
+from benchmarks.reports import fmt, markdown_header, markdown_table
+from benchmarks.scenes import PROTOCOL_EVERY, PROTOCOL_VIEWS, protocol_scene, resolve_scene
+
+BUNDLED = provenance.REPO / "poro_nerfstudio" / "scene_data" / "mic_100"  # its test split is the 25 protocol views
+SILHOUETTE_ALPHA = 0.5  # ground truth and render: a pixel is in the silhouette above this alpha / accumulation
+
+
+def train(scene: Path, steps: int, out: Path) -> Path:
+    """``ns-train poro-nerfacto`` on ``scene`` for ``steps`` (the method's defaults otherwise); its config.yml."""
+    ns_train = Path(sys.executable).parent / "ns-train"
+    cmd = [str(ns_train), "poro-nerfacto", "--data", str(scene), "--output-dir", str(out), "--experiment-name",
+           scene.name, "--timestamp", f"steps{steps}", "--max-num-iterations", str(steps), "--steps-per-save",
+           str(steps), "--vis", "tensorboard"]  # fmt: skip
+    subprocess.run(cmd, check=True, env=dict(os.environ, PYTHONWARNINGS="ignore"))
+    return out / scene.name / "poro-nerfacto" / f"steps{steps}" / "config.yml"
+
+
+def protocol_indices(dataset: Any) -> List[int]:
+    """Indices of the protocol's views (``r_<n>``, ``n % 8 == 0``) in ``dataset``; exits unless there are 25."""
+    names = [Path(f).stem for f in dataset.image_filenames]
+    picked = [i for i, n in enumerate(names) if n.startswith("r_") and int(n[2:]) % PROTOCOL_EVERY == 0]
+    if len(picked) != PROTOCOL_VIEWS:
+        raise SystemExit(f"the run's eval split has {len(picked)} protocol views (r_<n>, n % {PROTOCOL_EVERY} == 0), "
+                         f"not {PROTOCOL_VIEWS}: train on a Blender scene's full test split (200 views) or on its "
+                         "protocol folder (benchmarks.scenes.protocol_scene).")
+    return picked
+
+
+@torch.no_grad()
+def score(config: Path, resolution: int, level: float) -> Dict[str, Any]:
+    """Extract the mesh of the run ``config`` and score it and the renderer on the protocol views."""
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    from poro_nerfstudio.level_set import level_set_mesh
+    from poro_nerfstudio.mesh_silhouette import camera_silhouette, silhouette_iou
+
+    _, pipeline, _, step = eval_setup(config, test_mode="test")
+    model, dataset = pipeline.model, pipeline.datamanager.eval_dataset
+    t0 = time.perf_counter()
+    mesh = level_set_mesh(model, resolution, level)
+    mesh_s = time.perf_counter() - t0
+    views = []
+    for i in protocol_indices(dataset):
+        gt_rgb, alpha = load_ground_truth(dataset.image_filenames[i])
+        if alpha is None:
+            raise SystemExit(f"{dataset.image_filenames[i]} has no alpha: the silhouette IoU needs a Blender scene.")
+        target = alpha > SILHOUETTE_ALPHA
+        t0 = time.perf_counter()
+        silhouette = camera_silhouette(mesh, dataset.cameras, i)
+        raster_s = time.perf_counter() - t0
+        outputs = model.get_outputs_for_camera(dataset.cameras[i : i + 1].to(model.device))
+        rendered = view_metrics(outputs, gt_rgb, alpha)
+        render_mask = outputs["accumulation"].float().cpu()[..., 0] > SILHOUETTE_ALPHA
+        views.append({
+            "view": Path(dataset.image_filenames[i]).stem, "mesh_iou": silhouette_iou(silhouette, target),
+            "render_iou": silhouette_iou(render_mask, target), "raster_s": raster_s, **rendered,
+        })  # fmt: skip
+    mean = lambda key: statistics.fmean(v[key] for v in views)  # noqa: E731
+    return {
+        "config": str(config), "step": step, "faces": len(mesh.faces), "vertices": len(mesh.vertices),
+        "watertight": bool(mesh.is_watertight), "mesh_s": mesh_s, "views": views,
+        **{key: mean(key) for key in ("mesh_iou", "render_iou", "silhouette_error", "floater_mass", "psnr")},
+        "raster_s": statistics.median(v["raster_s"] for v in views),
+    }  # fmt: skip
+
+
+def report(result: Dict[str, Any], facts: Dict[str, str], scene: str, resolution: int, level: float) -> str:
+    extra = [f"scene: {scene}; run: `{result['config']}` (step {result['step']})",
+             f"mesh: rho = {level}, {resolution}^3 grid over the field's box, marching cubes (scikit-image)",
+             f"protocol: the {PROTOCOL_VIEWS} test views r_0, r_8, ..., r_192; silhouettes: alpha > "
+             f"{SILHOUETTE_ALPHA} (ground truth), accumulation > {SILHOUETTE_ALPHA} (render)"]  # fmt: skip
+    text = markdown_header(f"Level-set mesh silhouette IoU: {scene}", provenance.finish(facts), extra)
+    text += markdown_table(
+        ["mesh IoU (mean)", "render IoU", "silhouette error", "floater mass", "test PSNR", "faces", "watertight",
+         "mesh s", "raster s/view"],
+        [[fmt(result["mesh_iou"], 4), fmt(result["render_iou"], 4), fmt(result["silhouette_error"], 4),
+          fmt(result["floater_mass"], 4), fmt(result["psnr"], 2), result["faces"], result["watertight"],
+          fmt(result["mesh_s"], 1), fmt(result["raster_s"], 2)]],
+    )  # fmt: skip
+    text += "\nPer view:\n" + markdown_table(
+        ["view", "mesh IoU", "render IoU", "silhouette error", "floater mass", "PSNR"],
+        [[v["view"], fmt(v["mesh_iou"], 4), fmt(v["render_iou"], 4), fmt(v["silhouette_error"], 4),
+          fmt(v["floater_mass"], 4), fmt(v["psnr"], 2)] for v in result["views"]],
+    )  # fmt: skip
+    return text
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--scene", help="'bundled' (the 100x100 mic), or a Blender scene folder or name under "
+                                        "--data-root (e.g. lego_200): trained with ns-train first")  # fmt: skip
+    source.add_argument("--load-config", type=Path, help="an existing run's config.yml to score")
+    parser.add_argument("--steps", type=int, default=1000, help="training iterations with --scene")
+    parser.add_argument("--resolution", type=int, default=256, help="marching-cubes grid vertices per axis")
+    parser.add_argument("--level", type=float, default=0.5, help="the surface's porosity")
+    parser.add_argument("--data-root", type=Path, default=DEFAULT_DATA_ROOT)
+    parser.add_argument("--runs-dir", type=Path, default=provenance.REPO / "outputs" / "mesh_iou",
+                        help="where --scene's training run goes")  # fmt: skip
+    parser.add_argument("--out-dir", type=Path, default=DEFAULT_RESULTS_DIR)
+    parser.add_argument("--name", help="the result file's suffix: mesh_iou_<name>.md (default: the scene's name)")
+    args = parser.parse_args(argv)
+    quiet_warnings()
+    facts = provenance.facts()
+    if args.scene is not None:
+        if args.scene == "bundled":
+            scene, folder = "bundled mic_100", BUNDLED
+        else:
+            folder = resolve_scene(args.scene, args.data_root)
+            scene, folder = folder.name, protocol_scene(folder, args.runs_dir / "scenes")
+        t0 = time.perf_counter()
+        config = train(folder, args.steps, args.runs_dir)
+        extra_note = f"; trained here for {args.steps} steps in {time.perf_counter() - t0:.0f} s wall (with start-up)"
+        name = args.name or folder.name.split("_every")[0]
+    else:
+        config, scene, extra_note = args.load_config, str(args.load_config), ""
+        name = args.name or "run"
+    result = score(config, args.resolution, args.level)
+    text = report(result, facts, scene + extra_note, args.resolution, args.level)
+    write_text(args.out_dir / f"mesh_iou_{name}.md", text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
