@@ -27,6 +27,8 @@ LIGHT_MODULES = (
     "occupancy",
     "marching",
     "losses",
+    "level_set",
+    "mesh_silhouette",
 )
 
 
