@@ -12,7 +12,9 @@ silhouette error    ``mean |accumulation - alpha|`` (:mod:`benchmarks.evaluation
 floater mass        ``mean(accumulation where alpha == 0)`` (:mod:`benchmarks.evaluation`)                  lower
 ==================  =====================================================================================  ======
 
-The mesh is :func:`poro_nerfstudio.level_set.level_set_mesh` at ``--resolution``; its silhouette is rasterised at
+The mesh is :func:`poro_nerfstudio.level_set.level_set_mesh` at ``--resolution``, one per ``--levels`` (0.5, the
+level the model defines, and lower ones: the renderer makes a pixel opaque over several samples of lower rho, so the
+0.5 surface lies inside the object); its silhouette is rasterised at
 pixel centres (every projected triangle's bounding box, vectorised in torch), which takes well under a second per
 100x100 view on this CPU, so the renderer's own outputs dominate the time. The mesh IoU scores the geometry alone
 (a surface, no transparency); the renderer's numbers score what the images show.
@@ -35,7 +37,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import torch
 
@@ -45,19 +47,29 @@ from benchmarks.evaluation import load_ground_truth, view_metrics
 from benchmarks.files import write_text
 from benchmarks.reports import fmt, markdown_header, markdown_table
 from benchmarks.scenes import PROTOCOL_EVERY, PROTOCOL_VIEWS, protocol_scene, resolve_scene
+from poro_nerfstudio.level_set import check_level
 
 BUNDLED = provenance.REPO / "poro_nerfstudio" / "scene_data" / "mic_100"  # its test split is the 25 protocol views
 SILHOUETTE_ALPHA = 0.5  # ground truth and render: a pixel is in the silhouette above this alpha / accumulation
 
 
-def train(scene: Path, steps: int, out: Path) -> Path:
-    """``ns-train poro-nerfacto`` on ``scene`` for ``steps`` (the method's defaults otherwise); its config.yml."""
+def train(scene: Path, steps: int, out: Path) -> Tuple[Path, str]:
+    """``ns-train poro-nerfacto`` on ``scene`` for ``steps`` (the method's defaults otherwise): its config.yml, and a
+    note of the training's wall time. A run already trained there is reused, with the time it took then."""
+    run_dir = out / scene.name / "poro-nerfacto" / f"steps{steps}"
+    timing = run_dir / "train_wall_s.txt"
+    if (run_dir / "config.yml").is_file() and timing.is_file():
+        return run_dir / "config.yml", f"trained for {steps} steps in {timing.read_text().strip()} s wall (with " \
+            "start-up), by an earlier call of this command; reused"
     ns_train = Path(sys.executable).parent / "ns-train"
+    t0 = time.perf_counter()
     cmd = [str(ns_train), "poro-nerfacto", "--data", str(scene), "--output-dir", str(out), "--experiment-name",
            scene.name, "--timestamp", f"steps{steps}", "--max-num-iterations", str(steps), "--steps-per-save",
            str(steps), "--vis", "tensorboard"]  # fmt: skip
     subprocess.run(cmd, check=True, env=dict(os.environ, PYTHONWARNINGS="ignore"))
-    return out / scene.name / "poro-nerfacto" / f"steps{steps}" / "config.yml"
+    seconds = f"{time.perf_counter() - t0:.0f}"
+    write_text(timing, seconds)
+    return run_dir / "config.yml", f"trained here for {steps} steps in {seconds} s wall (with start-up)"
 
 
 def protocol_indices(dataset: Any) -> List[int]:
@@ -72,8 +84,8 @@ def protocol_indices(dataset: Any) -> List[int]:
 
 
 @torch.no_grad()
-def score(config: Path, resolution: int, level: float) -> Dict[str, Any]:
-    """Extract the mesh of the run ``config`` and score it and the renderer on the protocol views."""
+def score(config: Path, resolution: int, levels: Sequence[float]) -> Dict[str, Any]:
+    """Extract the meshes of the run ``config`` at ``levels``; score them and the renderer on the protocol views."""
     from nerfstudio.utils.eval_utils import eval_setup
 
     from poro_nerfstudio.level_set import level_set_mesh
@@ -81,9 +93,11 @@ def score(config: Path, resolution: int, level: float) -> Dict[str, Any]:
 
     _, pipeline, _, step = eval_setup(config, test_mode="test")
     model, dataset = pipeline.model, pipeline.datamanager.eval_dataset
-    t0 = time.perf_counter()
-    mesh = level_set_mesh(model, resolution, level)
-    mesh_s = time.perf_counter() - t0
+    meshes, mesh_s = [], []
+    for level in levels:
+        t0 = time.perf_counter()
+        meshes.append(level_set_mesh(model, resolution, level))
+        mesh_s.append(time.perf_counter() - t0)
     views = []
     for i in protocol_indices(dataset):
         gt_rgb, alpha = load_ground_truth(dataset.image_filenames[i])
@@ -91,40 +105,52 @@ def score(config: Path, resolution: int, level: float) -> Dict[str, Any]:
             raise SystemExit(f"{dataset.image_filenames[i]} has no alpha: the silhouette IoU needs a Blender scene.")
         target = alpha > SILHOUETTE_ALPHA
         t0 = time.perf_counter()
-        silhouette = camera_silhouette(mesh, dataset.cameras, i)
-        raster_s = time.perf_counter() - t0
+        silhouettes = [camera_silhouette(mesh, dataset.cameras, i) for mesh in meshes]
+        raster_s = (time.perf_counter() - t0) / len(meshes)
         outputs = model.get_outputs_for_camera(dataset.cameras[i : i + 1].to(model.device))
         rendered = view_metrics(outputs, gt_rgb, alpha)
         render_mask = outputs["accumulation"].float().cpu()[..., 0] > SILHOUETTE_ALPHA
         views.append({
-            "view": Path(dataset.image_filenames[i]).stem, "mesh_iou": silhouette_iou(silhouette, target),
+            "view": Path(dataset.image_filenames[i]).stem,
+            "mesh_iou": [silhouette_iou(silhouette, target) for silhouette in silhouettes],
+            "mesh_precision": [float((silhouette & target).sum() / silhouette.sum().clamp(min=1))
+                               for silhouette in silhouettes],
             "render_iou": silhouette_iou(render_mask, target), "raster_s": raster_s, **rendered,
         })  # fmt: skip
     mean = lambda key: statistics.fmean(v[key] for v in views)  # noqa: E731
+    mesh_mean = lambda key, k: statistics.fmean(v[key][k] for v in views)  # noqa: E731
     return {
-        "config": str(config), "step": step, "faces": len(mesh.faces), "vertices": len(mesh.vertices),
-        "watertight": bool(mesh.is_watertight), "mesh_s": mesh_s, "views": views,
-        **{key: mean(key) for key in ("mesh_iou", "render_iou", "silhouette_error", "floater_mass", "psnr")},
+        "config": str(config), "step": step, "views": views,
+        "meshes": [{"level": level, "faces": len(mesh.faces), "watertight": bool(mesh.is_watertight), "mesh_s": s,
+                    "mesh_iou": mesh_mean("mesh_iou", k), "mesh_precision": mesh_mean("mesh_precision", k)}
+                   for k, (level, mesh, s) in enumerate(zip(levels, meshes, mesh_s))],
+        **{key: mean(key) for key in ("render_iou", "silhouette_error", "floater_mass", "psnr")},
         "raster_s": statistics.median(v["raster_s"] for v in views),
     }  # fmt: skip
 
 
-def report(result: Dict[str, Any], facts: Dict[str, str], scene: str, resolution: int, level: float) -> str:
+def report(result: Dict[str, Any], facts: Dict[str, str], scene: str, resolution: int) -> str:
     extra = [f"scene: {scene}; run: `{result['config']}` (step {result['step']})",
-             f"mesh: rho = {level}, {resolution}^3 grid over the field's box, marching cubes (scikit-image)",
+             f"meshes: rho = level on a {resolution}^3 grid over the field's box, marching cubes (scikit-image)",
              f"protocol: the {PROTOCOL_VIEWS} test views r_0, r_8, ..., r_192; silhouettes: alpha > "
-             f"{SILHOUETTE_ALPHA} (ground truth), accumulation > {SILHOUETTE_ALPHA} (render)"]  # fmt: skip
-    text = markdown_header(f"Level-set mesh silhouette IoU: {scene}", provenance.finish(facts), extra)
-    text += markdown_table(
-        ["mesh IoU (mean)", "render IoU", "silhouette error", "floater mass", "test PSNR", "faces", "watertight",
-         "mesh s", "raster s/view"],
-        [[fmt(result["mesh_iou"], 4), fmt(result["render_iou"], 4), fmt(result["silhouette_error"], 4),
-          fmt(result["floater_mass"], 4), fmt(result["psnr"], 2), result["faces"], result["watertight"],
-          fmt(result["mesh_s"], 1), fmt(result["raster_s"], 2)]],
+             f"{SILHOUETTE_ALPHA} (ground truth), accumulation > {SILHOUETTE_ALPHA} (render)",
+             "mesh precision: the fraction of the mesh's silhouette pixels that are object pixels"]  # fmt: skip
+    text = markdown_header(f"Level-set mesh silhouette IoU: {scene.split(';')[0]}", provenance.finish(facts), extra)
+    text += "\nThe renderer, on the same views:\n" + markdown_table(
+        ["render IoU (acc > 0.5)", "silhouette error", "floater mass", "test PSNR"],
+        [[fmt(result["render_iou"], 4), fmt(result["silhouette_error"], 4), fmt(result["floater_mass"], 4),
+          fmt(result["psnr"], 2)]],
     )  # fmt: skip
-    text += "\nPer view:\n" + markdown_table(
-        ["view", "mesh IoU", "render IoU", "silhouette error", "floater mass", "PSNR"],
-        [[v["view"], fmt(v["mesh_iou"], 4), fmt(v["render_iou"], 4), fmt(v["silhouette_error"], 4),
+    text += "\nThe meshes (means over the views):\n" + markdown_table(
+        ["level (rho)", "mesh IoU", "mesh precision", "faces", "watertight", "mesh s"],
+        [[m["level"], fmt(m["mesh_iou"], 4), fmt(m["mesh_precision"], 4), m["faces"], m["watertight"],
+          fmt(m["mesh_s"], 1)] for m in result["meshes"]],
+    )  # fmt: skip
+    levels = [m["level"] for m in result["meshes"]]
+    text += f"\nPer view (rasterising a mesh: {result['raster_s']:.3f} s per view, median):\n" + markdown_table(
+        ["view", *(f"mesh IoU, rho = {level}" for level in levels), "render IoU", "silhouette error", "floater mass",
+         "PSNR"],
+        [[v["view"], *(fmt(x, 4) for x in v["mesh_iou"]), fmt(v["render_iou"], 4), fmt(v["silhouette_error"], 4),
           fmt(v["floater_mass"], 4), fmt(v["psnr"], 2)] for v in result["views"]],
     )  # fmt: skip
     return text
@@ -138,7 +164,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     source.add_argument("--load-config", type=Path, help="an existing run's config.yml to score")
     parser.add_argument("--steps", type=int, default=1000, help="training iterations with --scene")
     parser.add_argument("--resolution", type=int, default=256, help="marching-cubes grid vertices per axis")
-    parser.add_argument("--level", type=float, default=0.5, help="the surface's porosity")
+    parser.add_argument("--levels", type=float, nargs="+", default=[0.5, 0.2, 0.1], help="the surfaces' porosity")
     parser.add_argument("--data-root", type=Path, default=DEFAULT_DATA_ROOT)
     parser.add_argument("--runs-dir", type=Path, default=provenance.REPO / "outputs" / "mesh_iou",
                         help="where --scene's training run goes")  # fmt: skip
@@ -153,15 +179,16 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         else:
             folder = resolve_scene(args.scene, args.data_root)
             scene, folder = folder.name, protocol_scene(folder, args.runs_dir / "scenes")
-        t0 = time.perf_counter()
-        config = train(folder, args.steps, args.runs_dir)
-        extra_note = f"; trained here for {args.steps} steps in {time.perf_counter() - t0:.0f} s wall (with start-up)"
+        config, note = train(folder, args.steps, args.runs_dir)
+        extra_note = f"; {note}"
         name = args.name or folder.name.split("_every")[0]
     else:
         config, scene, extra_note = args.load_config, str(args.load_config), ""
         name = args.name or "run"
-    result = score(config, args.resolution, args.level)
-    text = report(result, facts, scene + extra_note, args.resolution, args.level)
+    for level in args.levels:
+        check_level(level)
+    result = score(config, args.resolution, args.levels)
+    text = report(result, facts, scene + extra_note, args.resolution)
     write_text(args.out_dir / f"mesh_iou_{name}.md", text)
     print(text)
     return 0

@@ -186,8 +186,13 @@ def test_level_set_mesh_command_on_the_trained_run(trained: Path):
     from PIL import Image
 
     alpha = np.asarray(Image.open(dataset.image_filenames[0]).convert("RGBA"))[..., 3] / 255.0
-    iou = silhouette_iou(camera_silhouette(mesh, dataset.cameras, 0), torch.from_numpy(alpha > 0.5))
-    assert iou > 0.6, f"mesh silhouette IoU {iou:.2f} against the ground truth of test view 0"
+    silhouette, target = camera_silhouette(mesh, dataset.cameras, 0), torch.from_numpy(alpha > 0.5)
+    # The rho = 0.5 surface lies inside the object (on the README's run it covers 32% of this view's silhouette,
+    # all of it on the object: docs/after_training.md), so the check is that the mesh projects onto the object; a
+    # camera convention or an offset wrong in the mesh or the rasteriser puts its pixels off it.
+    on_object = float((silhouette & target).sum() / silhouette.sum().clamp(min=1))
+    assert silhouette.sum() > 50 and on_object > 0.9, f"{on_object:.2f} of the mesh's pixels on the object"
+    assert silhouette_iou(silhouette, target) > 0.1
 
 
 def test_level_set_command_refuses_a_bad_level(trained: Path):
