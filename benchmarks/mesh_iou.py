@@ -14,15 +14,16 @@ floater mass        ``mean(accumulation where alpha == 0)`` (:mod:`benchmarks.ev
 
 The mesh is :func:`poro_nerfstudio.level_set.level_set_mesh` at ``--resolution``, one per ``--levels`` (0.5, the
 level the model defines, and lower ones: the renderer makes a pixel opaque over several samples of lower rho, so the
-0.5 surface lies inside the object); its silhouette is rasterised at
-pixel centres (every projected triangle's bounding box, vectorised in torch), which takes well under a second per
-100x100 view on this CPU, so the renderer's own outputs dominate the time. The mesh IoU scores the geometry alone
+0.5 surface lies inside the object); its silhouette is rasterised at pixel centres (every projected triangle's
+bounding box, vectorised in torch: 0.06 s per 200x200 view for a 319k-face mesh on this CPU), so meshing and the
+renderer dominate the time. Mesh precision is the fraction of the mesh's silhouette on the object. The mesh IoU scores the geometry alone
 (a surface, no transparency); the renderer's numbers score what the images show.
 
-Usage (trains with ``ns-train`` first when ``--scene`` is given; ``--load-config`` scores an existing run)::
+Usage (``--scene`` trains with ``ns-train`` first, into ``--runs-dir``, and reuses a run it trained there before;
+``--load-config`` scores an existing run)::
 
     flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.mesh_iou --scene bundled --steps 1000
-    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.mesh_iou --scene lego_200 --steps 1500
+    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.mesh_iou --scene lego_200 --steps 1200
     flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.mesh_iou --load-config outputs/.../config.yml
 
 Writes ``--out-dir``/``mesh_iou_<name>.md`` (the header facts, the summary, the per-view table) and prints it.
