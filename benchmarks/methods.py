@@ -59,10 +59,16 @@ NERFACTO_TUNED: Dict[str, Any] = {
 
 
 def set_dotted(obj: Any, dotted: str, value: Any) -> None:
-    """``set_dotted(cfg, "pipeline.model.num_levels", 12)`` sets ``cfg.pipeline.model.num_levels = 12``."""
+    """``set_dotted(cfg, "pipeline.model.num_levels", 12)`` sets ``cfg.pipeline.model.num_levels = 12``; a dict
+    on the way is indexed by key (``"optimizers.fields.optimizer.lr"``)."""
     *parents, leaf = dotted.split(".")
     for name in parents:
-        obj = getattr(obj, name)
+        if isinstance(obj, dict):
+            if name not in obj:
+                raise AttributeError(f"no key {name!r} among {sorted(obj)} (from {dotted!r})")
+            obj = obj[name]
+        else:
+            obj = getattr(obj, name)
     if not hasattr(obj, leaf):
         raise AttributeError(f"{type(obj).__name__} has no field {leaf!r} (from {dotted!r})")
     setattr(obj, leaf, value)

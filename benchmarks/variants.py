@@ -24,6 +24,11 @@ defaults, for test PSNR on every test image.
 ``field`` (issue #4), at equal **training time**: the hash grid's and the MLPs' sizes, one at a time around the
 defaults (16 levels, 2^17 rows per level, finest resolution 1024, MLP widths 64).
 
+``activation`` (issue #15), at equal training time: the rho head's activation alone, porosity (the default)
+against nerfacto's density (``field_activation``), at three learning rates of the field's Adam (1e-3, 1e-2, 1e-1;
+the decay's final rate a tenth of each), on lego_200 and horns; one seed per invocation (``--seed``), three seeds
+for the study.
+
 ``widths``, at equal training time on lego_200 and mic_200 to 600 s: the field study's best change (MLP widths 32)
 against 64, both pinned by overrides so that the study does not change meaning when a default does.
 
@@ -130,6 +135,23 @@ STUDIES: Dict[str, Study] = {
         eval_views=13,
         question="The field study's most promising change, at the scoreboard's budget and on a second scene: MLP widths "
         "32 against 64, everything else at the defaults. The widths-32 run on lego_200 is the field study's, extended.",
+    ),
+    "activation": Study(
+        variants=tuple(
+            (f"{activation}, lr {lr:g}", (
+                (M + "field_activation", activation),
+                ("optimizers.fields.optimizer.lr", lr),
+                ("optimizers.fields.scheduler.lr_final", lr / 10),
+            ))
+            for activation in ("porosity", "density") for lr in (1e-3, 1e-2, 1e-1)
+        ),  # every setting pinned, so that the study means the same whichever is the default
+        scenes=("lego_200", "horns"),
+        points="60,120,300",
+        unit="s",
+        rays_per_batch=None,
+        eval_views=8,
+        question="Does the porosity activation itself (nothing else changed) train faster or more stably than "
+        "nerfacto's density, across learning rates?",
     ),
     "real": Study(
         variants=(

@@ -7,9 +7,10 @@
     u(x, d) = \\mathrm{MLP}_c([h_{1:}, \\mathrm{SH}(d), e_{\\text{image}}]), \\qquad c = \\sigma(u)
 
 ``a`` is the porosity logit of ``docs/design.md`` §1 (``rho`` is the fraction of a reference step ``delta0`` that is
-occupied); it is not a density. ``u`` is the colour head's pre-sigmoid output, which the MLE loss compares in logit
-space. The two heads are separate methods so that the model can run the colour head only on the samples that
-survive empty-space skipping and early termination.
+occupied); it is not a density. With ``activation="density"`` the head is nerfacto's density instead, handed to the
+renderer as the porosity logit of the same ``tau`` (:mod:`poro_nerfstudio.activation`). ``u`` is the colour head's
+pre-sigmoid output, which the MLE loss compares in logit space. The two heads are separate methods so that the
+model can run the colour head only on the samples that survive empty-space skipping and early termination.
 
 Where it breaks:
 - positions are normalised to ``[0, 1]^3`` by the scene box (bounded scenes) or, in unbounded scenes, mapped by the
@@ -28,6 +29,7 @@ import torch
 from jaxtyping import Float, Int
 from torch import Tensor, nn
 
+from poro_nerfstudio.activation import ACTIVATIONS, density_logit
 from poro_nerfstudio.encoding import HashGridEncoding
 from poro_nerfstudio.spherical_harmonics import spherical_harmonics
 
@@ -72,6 +74,10 @@ class PoroField(nn.Module):
         spatial_distortion: e.g. ``SceneContraction(order=inf)`` for unbounded scenes; ``None`` for bounded ones.
         num_images, appearance_embedding_dim: per-image appearance codes (0 disables them).
         logit_bias: added to the rho head, so that a fresh field is mostly transparent (see :func:`initial_logit`).
+            Porosity activation only.
+        activation: "porosity" (``a = h_0 + b``) or "density" (nerfacto's ``sigma = s trunc_exp(h_0)``, as the logit
+            :func:`poro_nerfstudio.activation.density_logit`).
+        delta0, average_init_density: the reference step and nerfacto's ``s``, for the density activation.
     """
 
     def __init__(
@@ -91,8 +97,16 @@ class PoroField(nn.Module):
         num_images: int = 0,
         appearance_embedding_dim: int = 0,
         logit_bias: float = 0.0,
+        activation: str = "porosity",
+        delta0: float = 1.0,
+        average_init_density: float = 0.01,
     ) -> None:
         super().__init__()
+        if activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {ACTIVATIONS}, got {activation!r}.")
+        self.activation = activation
+        self.delta0 = delta0
+        self.average_init_density = average_init_density
         self.register_buffer("aabb", aabb.detach().clone().float())
         self.spatial_distortion = spatial_distortion
         self.geo_feat_dim = geo_feat_dim
@@ -128,7 +142,13 @@ class PoroField(nn.Module):
     ) -> tuple[Float[Tensor, "*bs"], Float[Tensor, "*bs geo_feat_dim"]]:
         """The porosity logit ``a`` and the geometry features for the colour head."""
         h = self.mlp_base(self.encoding(self.normalize_positions(positions)))
-        return h[..., 0] + self.logit_bias, h[..., 1:]
+        return self._activate(h[..., 0]), h[..., 1:]
+
+    def _activate(self, h0: Tensor) -> Tensor:
+        """The rho head's raw output to the logit ``a`` (module docstring)."""
+        if self.activation == "density":
+            return density_logit(h0, self.delta0, self.average_init_density)
+        return h0 + self.logit_bias
 
     def logits(self, positions: Float[Tensor, "*bs 3"]) -> Float[Tensor, "*bs"]:
         """The porosity logit ``a`` alone."""
@@ -144,12 +164,13 @@ class PoroField(nn.Module):
         (:func:`poro_nerfstudio.normals.central_difference_gradients`; ``normals_step = 0`` selects this one).
 
         Where it breaks: the encoding interpolates trilinearly, so this gradient is piecewise smooth, jumps across
-        the cell faces of every level, and is zero outside the box (positions are clamped onto it).
+        the cell faces of every level, and is zero outside the box (positions are clamped onto it). With the density
+        activation the gradient is ``trunc_exp``'s, so it saturates where ``|h_0| > 15`` (its direction is kept).
         """
         with torch.enable_grad():
             x = positions.detach().requires_grad_(True)
             h = self.mlp_base(self.encoding(self.normalize_positions(x), position_grad=True))
-            (grad,) = torch.autograd.grad(h[..., 0].sum(), x)
+            (grad,) = torch.autograd.grad(self._activate(h[..., 0]).sum(), x)
         return grad.detach()
 
     def rho(self, positions: Float[Tensor, "*bs 3"]) -> Float[Tensor, "*bs"]:

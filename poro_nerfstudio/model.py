@@ -109,6 +109,9 @@ class PoroNerfactoModel(Model):
             num_images=self.num_train_data if use_appearance else 0,
             appearance_embedding_dim=cfg.appearance_embedding_dim,
             logit_bias=initial_logit(diagonal, self.delta0, cfg.init_accumulation),
+            activation=cfg.field_activation,
+            delta0=self.delta0,
+            average_init_density=cfg.average_init_density,
         )
         levels = self._per_scene(cfg.grid_levels, 1, 4)
         self.occupancy_grid = OccupancyGrid(aabb=aabb.flatten(), resolution=cfg.grid_resolution, levels=levels)

@@ -114,7 +114,15 @@ class PoroNerfactoModelConfig(ModelConfig):
     sh_degree: int = 4
     """Spherical-harmonics bands for the view direction (4 bands: 16 numbers)."""
     init_accumulation: float = 0.5
-    """Accumulation of a ray crossing the whole box at initialisation; sets the rho head's bias. In (0, 1)."""
+    """Accumulation of a ray crossing the whole box at initialisation; sets the rho head's bias. In (0, 1). Porosity
+    activation only."""
+    field_activation: Literal["porosity", "density"] = "porosity"
+    """The rho head's activation (:mod:`poro_nerfstudio.activation`): "porosity" (``rho = sigmoid(a)``, this model)
+    or "density" (nerfacto's ``sigma = average_init_density * trunc_exp(h)``, with nerfacto's initialisation: no
+    bias), handed to the same renderer, sampler and grid as the porosity logit of the same ``tau``. For the
+    density-against-porosity study (issue #15); "density" trains with the "mse" loss only."""
+    average_init_density: float = 0.01
+    """nerfacto's ``average_init_density`` (its default): the density activation's scale ``s``. Unused otherwise."""
     # -- skipping
     skip_empty_space: bool = True
     """March only through occupied cells of the occupancy grid. False: uniform sampling, every ``delta0`` step between
@@ -220,6 +228,18 @@ class PoroNerfactoModelConfig(ModelConfig):
             raise ValueError(f"--pipeline.model.mle-s must be > 0, got {self.mle_s}.")
         if not 0 < self.mle_eps < 0.5:
             raise ValueError(f"--pipeline.model.mle-eps must be in (0, 0.5), got {self.mle_eps}; try 1e-3.")
+        if self.field_activation not in ("porosity", "density"):
+            raise ValueError(
+                f"--pipeline.model.field-activation must be 'porosity' or 'density', got {self.field_activation!r}."
+            )
+        if self.field_activation == "density" and self.loss == "mle":
+            raise ValueError(
+                "--pipeline.model.field-activation density trains with --pipeline.model.loss mse only: the MLE loss's "
+                "-log rho term differentiates trunc_exp's saturated gradient into e^(-15 - h) for h < -15, unbounded. "
+                "Use --pipeline.model.loss mse, or the porosity activation with MLE."
+            )
+        if not self.average_init_density > 0:
+            raise ValueError(f"--pipeline.model.average-init-density must be > 0, got {self.average_init_density}.")
         if not 0 < self.init_accumulation < 1:
             raise ValueError(f"--pipeline.model.init-accumulation must be in (0, 1), got {self.init_accumulation}.")
         if self.min_weight is not None and not 0 <= self.min_weight < 1:

@@ -249,3 +249,26 @@ def test_every_committed_result_names_the_command_that_made_it():
     missing = sorted(name for name, command in commands.items() if not command or "-m benchmarks." not in command)
     assert missing == [], f"result files without a `python -m benchmarks.<script>` command: {missing}"
     assert len(commands) >= 40  # every committed result was looked at
+
+
+def test_every_study_override_names_a_real_setting_of_the_method_config():
+    """Each variant's dotted path (through dicts such as ``optimizers``) resolves on poro-nerfacto's own config and
+    sets the value; a misspelt path fails here rather than an hour into a study."""
+    import copy
+
+    from benchmarks import variants
+    from benchmarks.methods import set_dotted
+    from poro_nerfstudio.method_configs.poro_nerfacto import poro_nerfacto
+
+    for name, study in variants.STUDIES.items():
+        for label, overrides in study.variants:
+            config = copy.deepcopy(poro_nerfacto.config)
+            for dotted, value in overrides:
+                set_dotted(config, dotted, value)
+                obj = config
+                for part in dotted.split("."):
+                    obj = obj[part] if isinstance(obj, dict) else getattr(obj, part)
+                assert obj == value, (name, label, dotted)
+    config = copy.deepcopy(poro_nerfacto.config)
+    with pytest.raises(AttributeError, match="no key 'feilds'"):
+        set_dotted(config, "optimizers.feilds.optimizer.lr", 1e-3)

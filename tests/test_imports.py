@@ -22,6 +22,7 @@ LIGHT_MODULES = (
     "hash_layout",
     "encoding",
     "spherical_harmonics",
+    "activation",
     "field",
     "geometry",
     "occupancy",
