@@ -136,3 +136,51 @@ def _stated_size_mismatch(path: Path, index: int, meta: dict, frame: dict, image
         f"{size[0]}x{size[1]}. nerfstudio builds the camera from the json, so its rays would miss the image or cover "
         "part of it: correct 'w'/'h' (and the intrinsics, if the image was resized) or the image."
     )
+
+
+WHITE = 250 / 255
+"""A pixel is white when every channel is at least this (8-bit 250: JPEG noise and anti-aliasing stay above it)."""
+WHITE_BORDER_FRACTION = 0.9
+"""Images whose border pixels are white at least this often are taken as composited on white (a real capture's
+border is rarely 90% pure white; a Blender render composited on white is 100% white there)."""
+
+
+def white_border_fraction(image) -> float:
+    """The fraction of an ``[H, W, 3]`` float image's border pixels (its first and last rows and columns) that are
+    white (every channel >= :data:`WHITE`). Example: a 4x4 white image with one black corner pixel -> 11/12."""
+    rows = [image[0], image[-1], image[1:-1, 0], image[1:-1, -1]]
+    border = [r.reshape(-1, image.shape[-1])[:, :3] for r in rows]
+    white = sum(int((b >= WHITE).all(dim=-1).sum()) for b in border)
+    return white / max(1, sum(b.shape[0] for b in border))
+
+
+def check_background_matches_images(background: str, dataset, max_images: int = 8) -> None:
+    """:class:`DataError` when ``--pipeline.model.background-color black`` meets training images composited on white.
+
+    The targets are the images as nerfstudio's dataset gives them (``get_image_float32``: an RGBA image is composited
+    on the dataparser's ``alpha_color`` there, white for Blender scenes unless told otherwise). Three-channel targets
+    whose border pixels are white at least :data:`WHITE_BORDER_FRACTION` of the time, over up to ``max_images``
+    training images spread over the set, would make the model paint white fog in front of its black background.
+    RGBA targets are blended with the model's own background, so any background is right for them. Decodes up to
+    ``max_images`` images (milliseconds for the bundled scene).
+    """
+    if background != "black" or len(dataset) == 0:
+        return
+    picks = sorted({round(i * (len(dataset) - 1) / max(1, max_images - 1)) for i in range(max_images)})
+    fractions = []
+    for index in picks:
+        image = dataset.get_image_float32(index)
+        if image.shape[-1] == 4:
+            return
+        fractions.append(white_border_fraction(image))
+    fraction = sum(fractions) / len(fractions)
+    if fraction < WHITE_BORDER_FRACTION:
+        return
+    alpha = getattr(dataset._dataparser_outputs, "alpha_color", None)
+    how = " (the data loader composites their alpha on white: the dataparser's alpha-color)" if alpha is not None else ""
+    raise DataError(
+        f"--pipeline.model.background-color black, but the training images are composited on white{how}: "
+        f"{fraction:.0%} of the border pixels of {len(picks)} of them are white, so the model would learn white fog "
+        "in front of a black background. Use --pipeline.model.background-color white (or auto); for RGBA images "
+        "(Blender scenes), --pipeline.datamanager.dataparser.alpha-color black composites them on black instead."
+    )

@@ -12,7 +12,9 @@ segments of a ray (False only where no point of the segment is occupied), backed
 (built by :mod:`poro_nerfstudio.coarse_table`).
 Both take points as three per-axis tensors. :func:`reference_occupied` is the slow per-point twin of the lookup.
 
-Everything here is device-agnostic torch (CPU or CUDA tensors) and runs without gradients.
+Everything here is device-agnostic torch (CPU or CUDA tensors) and runs without gradients. Under torch.distributed
+(multi-GPU training) rank 0 updates the grid and broadcasts it, so every rank marches the same one
+(:meth:`OccupancyGrid.update`).
 """
 
 from __future__ import annotations
@@ -21,16 +23,24 @@ import math
 from typing import Callable, List, Optional, Tuple
 
 import torch
+import torch.distributed as dist
 from jaxtyping import Bool, Float, Int
 from torch import Tensor, nn
 
 from poro_nerfstudio.coarse_table import COARSE_FACTOR, build_coarse_table, padded_coarse_index
 from poro_nerfstudio.geometry import cells_seen_by_cameras, enlarge_aabb
 
-__all__ = ["COARSE_FACTOR", "OccupancyGrid", "reference_occupied", "reference_occupied_point"]
+__all__ = ["COARSE_FACTOR", "OccupancyGrid", "distributed_rank", "reference_occupied", "reference_occupied_point"]
 
 def _is_positive_int(value) -> bool:
     return isinstance(value, int) and not isinstance(value, bool) and value >= 1
+
+
+def distributed_rank() -> Optional[int]:
+    """This process's rank when ``torch.distributed`` is initialised with more than one process, else None."""
+    if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() < 2:
+        return None
+    return dist.get_rank()
 
 
 class OccupancyGrid(nn.Module):
@@ -311,13 +321,43 @@ class OccupancyGrid(nn.Module):
         warmup_steps: int = 256,
         chunk_size: int = 2**18,
     ) -> None:
-        """One update now (nerfacc's ``_update``), whatever the step; see :meth:`update_every_n_steps`."""
+        """One update now (nerfacc's ``_update``), whatever the step; see :meth:`update_every_n_steps`.
+
+        Under ``torch.distributed`` (initialised, world size > 1: nerfstudio's ``--machine.num-devices N``) every rank
+        must march the same grid, but each rank draws its own cells and jitter (nerfstudio seeds rank ``r`` with
+        ``seed + r``), so each would carve a different one. Rank 0 updates and broadcasts ``occupancy`` and
+        ``binaries``; the other ranks skip the evaluation and receive them (:func:`distributed_rank`). Why a
+        broadcast and not the other two ways: a max all-reduce of ``occupancy`` undoes the decay (a cell that one
+        rank re-evaluated and decayed keeps another rank's undecayed value, so with different draws no cell ever
+        empties), and a shared seed gives one grid only where every rank computes bitwise the same ``rho``, which
+        different devices or thread counts need not. The broadcast is exact, costs 5 bytes per cell per update
+        (10 MB for one 128^3 level, every ``n`` steps) and saves the other ranks the evaluations. torch's DDP also
+        broadcasts rank 0's buffers before each forward of the wrapped model (``forward_sync_buffers``), but not
+        before the unwrapped model's passes, nor with that option off; the grid must not depend on it. The grid's
+        device must be one the process group's backend reduces on (CPU for gloo, CUDA for NCCL).
+        """
         if not 0.0 <= ema_decay <= 1.0:
             raise ValueError(f"ema_decay must be in [0, 1], got {ema_decay}; nerfacc uses 0.95.")
         if not occ_thre >= 0.0:
             raise ValueError(f"occ_thre must be >= 0 (a rho value), got {occ_thre}; nerfacc uses 0.01.")
         if not _is_positive_int(chunk_size):
             raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}.")
+        rank = distributed_rank()
+        if rank is None or rank == 0:
+            self._update_here(step, rho_fn, occ_thre, ema_decay, warmup_steps, chunk_size)
+        if rank is not None:
+            self._broadcast_from_rank_0()
+
+    def _broadcast_from_rank_0(self) -> None:
+        """Replace this rank's ``occupancy`` and ``binaries`` by rank 0's (a collective: every rank calls it)."""
+        dist.broadcast(self.occupancy, src=0)
+        binaries = self.binaries.to(torch.uint8)  # bool is not a dtype every backend broadcasts
+        dist.broadcast(binaries, src=0)
+        self.binaries = binaries.bool()
+
+    def _update_here(self, step: int, rho_fn: Callable, occ_thre: float, ema_decay: float, warmup_steps: int,
+                     chunk_size: int) -> None:
+        """The update of :meth:`update` on this process's grid, with this process's random stream."""
         cells = self.cells_per_level
         device = self.occupancy.device
         occupancy = self.occupancy.reshape(self.levels, cells)

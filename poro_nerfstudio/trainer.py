@@ -9,6 +9,8 @@
 - **No numpy in checkpoints.** nerfstudio's ``ExponentialDecayScheduler`` stores numpy floats in its state dict;
   ``torch.load`` in torch >= 2.6 defaults to ``weights_only=True`` and refuses them, which breaks ``ns-eval``,
   ``ns-render`` and resuming. Every numpy scalar or array is converted to Python or torch before saving.
+- **A resumed run ends where the uninterrupted one would.** ``--max-num-iterations`` (or the automatic length) is the
+  run's total: resuming from step ``s`` trains the iterations left, not that many again (nerfstudio's loop).
 - **Resume restores the random streams.** Checkpoints also hold the torch, CUDA, Python and numpy random states
   (:func:`rng_state`), restored after nerfstudio's own loading, so a resumed run draws the same rays, jitter and grid
   cells as an uninterrupted one; what the checkpoint lacks (model entries, optimiser groups, schedulers) is named
@@ -22,6 +24,8 @@
   It is hooked into nerfstudio's own ``train_iteration``, not a copy of it, so ``--log-gradients`` works as there.
   With a grad scaler (``--mixed-precision``), which skips such steps by itself, each skipped step is reported with
   the tensor, and ``--max-skipped-steps`` (10) in a row stop training the same way.
+- **Background and data agree.** ``--pipeline.model.background-color black`` on images composited on white is an
+  error at setup, before the first step (:func:`poro_nerfstudio.data_checks.check_background_matches_images`).
 """
 
 from __future__ import annotations
@@ -41,6 +45,8 @@ import torch
 from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackLocation
 from nerfstudio.engine.trainer import Trainer, TrainerConfig
 from nerfstudio.utils.rich_utils import CONSOLE
+
+from poro_nerfstudio.data_checks import check_background_matches_images
 
 
 class NonFiniteError(RuntimeError):
@@ -214,15 +220,20 @@ class PoroTrainer(Trainer):
         self._scale_before: Optional[float] = None  # the grad scaler's scale at this step's optimiser step
         self._nonfinite_at_step: Optional[str] = None  # what was not finite then (first_nonfinite)
         self._skipped_in_a_row = 0
+        self._nothing_to_train = False  # resumed from a checkpoint at or past the run's length
 
     def setup(self, test_mode="val") -> None:
         super().setup(test_mode=test_mode)
+        model = self.pipeline.model
+        check_background_matches_images(str(model.background_color), self.pipeline.datamanager.train_dataset)
         self.callbacks.append(
             TrainingCallback([TrainingCallbackLocation.AFTER_TRAIN_ITERATION], self._save_and_exit_if_interrupted)
         )
 
     def train(self) -> None:
         """nerfstudio's training loop, with SIGINT and SIGTERM turned into a checkpoint and a clean exit."""
+        if self._nothing_to_train:
+            return
         if threading.current_thread() is not threading.main_thread():  # signal handlers are the main thread's
             return super().train()
         previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
@@ -322,6 +333,7 @@ class PoroTrainer(Trainer):
         path = self._checkpoint_to_load()
         if path is None:
             return
+        self._train_to_the_same_last_step()
         state = torch.load(path, map_location="cpu", weights_only=True)
         pipeline = self.pipeline.module if hasattr(self.pipeline, "module") else self.pipeline
         saved = {k[len("module.") :] if k.startswith("module.") else k for k in state["pipeline"]}
@@ -344,6 +356,27 @@ class PoroTrainer(Trainer):
         else:
             CONSOLE.print(f"[yellow]{path} has no random state (written by an older version): the resumed run draws "
                           "other rays than an uninterrupted one would.")  # fmt: skip
+
+    def _train_to_the_same_last_step(self) -> None:
+        """Make ``max_num_iterations`` (here the run's total length) the iterations left after the restored step.
+
+        nerfstudio's loop runs ``max_num_iterations`` iterations from the restored step on, so the same command with
+        ``--load-dir`` would train a whole run's length again (1000 more steps after step 635 of the bundled run),
+        and end elsewhere than the uninterrupted run. Here a resumed run ends at the step the uninterrupted one ends
+        at: ``--max-num-iterations`` (or the automatic length, ``--train-epochs``) is the total; raise it to train
+        longer. A checkpoint at or past the total leaves nothing to train, and :meth:`train` returns at once.
+        """
+        total = self.config.max_num_iterations
+        left = total - self._start_step
+        self.config.max_num_iterations = max(0, left)
+        if left > 0:
+            CONSOLE.print(f"Resuming at step {self._start_step} of {total}: {left} iterations left "
+                          "(--max-num-iterations / --train-epochs set the total; raise them to train longer).")
+        else:
+            self._nothing_to_train = True
+            CONSOLE.print(f"[yellow]The checkpoint is of step {self._start_step - 1}, at or past the run's length "
+                          f"({total} iterations): nothing to train. Raise --max-num-iterations (or --train-epochs, "
+                          "--min-num-iterations) to train longer.")
 
     def _guard_optimizer_step(self, optimizers) -> None:
         """Run :func:`check_finite` inside nerfstudio's own ``train_iteration``, between its backward pass and its

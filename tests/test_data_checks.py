@@ -148,3 +148,63 @@ def test_stated_size_that_is_not_the_image(tmp_path: Path):
     with pytest.raises(DataError, match=r"'w'/'h' \(in the frame\) are \['wide', 18\], not whole numbers"):
         parse(edit(tmp_path / "c", lambda meta: (per_frame(meta), meta["frames"][0].update(w="wide"))))
     assert check_transforms(edit(tmp_path / "d", lambda meta: None) / "transforms.json") > 0
+
+
+def test_white_border_fraction_worked_example():
+    import torch
+
+    from poro_nerfstudio.data_checks import white_border_fraction
+
+    image = torch.ones(4, 4, 3)
+    image[0, 0] = 0.0  # 12 border pixels (4 + 4 + 2 + 2), one of them black
+    assert white_border_fraction(image) == 11 / 12
+    image[1:3, 1:3] = 0.0  # the interior is not read
+    assert white_border_fraction(image) == 11 / 12
+    assert white_border_fraction(torch.full((4, 4, 3), 249 / 255)) == 0.0  # below 8-bit 250 is not white
+
+
+class FakeDataset:
+    """What the check reads of nerfstudio's InputDataset: its length, the float images and the dataparser outputs."""
+
+    def __init__(self, images, alpha_color=None):
+        from types import SimpleNamespace
+
+        self.images, self._dataparser_outputs = images, SimpleNamespace(alpha_color=alpha_color)
+
+    def __len__(self):
+        return len(self.images)
+
+    def get_image_float32(self, index):
+        return self.images[index]
+
+
+def test_black_background_on_white_images_is_refused_and_other_cases_pass():
+    import torch
+
+    from poro_nerfstudio.data_checks import check_background_matches_images
+
+    on_white = torch.ones(10, 12, 3)
+    on_white[3:7, 4:8] = 0.2  # an object in the middle
+    with pytest.raises(DataError, match=r"background-color black, but the training images are composited on white: "
+                                        r"100% of the border pixels of 3 of them"):  # fmt: skip
+        check_background_matches_images("black", FakeDataset([on_white] * 3))
+    check_background_matches_images("white", FakeDataset([on_white] * 3))  # white on white: right
+    check_background_matches_images("black", FakeDataset([on_white.clone() * 0.5] * 3))  # a grey border: a real scene
+    check_background_matches_images("black", FakeDataset([torch.ones(10, 12, 4)] * 3))  # RGBA: the model blends it
+
+
+def test_ns_train_with_black_background_on_the_bundled_scene_fails_before_training(tmp_path: Path):
+    """The bundled Blender scene's RGBA images are composited on white by the loader (alpha-color white): a black
+    background is refused at setup, naming both fixes, and no step runs (no checkpoint)."""
+    import subprocess
+
+    from test_end_to_end import train_cmd
+
+    cmd = train_cmd(tmp_path, 3, "--steps-per-save", "1", "--pipeline.model.background-color", "black")
+    proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert proc.returncode != 0
+    text = flat(proc.stdout + proc.stderr)
+    assert ("--pipeline.model.background-color black, but the training images are composited on white (the data "
+            "loader composites their alpha on white") in text, text[-3000:]  # fmt: skip
+    assert "--pipeline.datamanager.dataparser.alpha-color black" in text
+    assert not list(tmp_path.rglob("*.ckpt"))

@@ -116,7 +116,7 @@ def test_render_interpolate_writes_images(trained: Path):
 def test_resume_continues_from_checkpoint(trained: Path, tmp_path: Path):
     ckpt_dir = trained / "nerfstudio_models"
     out = tmp_path / "resumed"
-    proc = run(train_cmd(out, 4, "--load-dir", str(ckpt_dir)), cwd=tmp_path)
+    proc = run(train_cmd(out, ITERS + 4, "--load-dir", str(ckpt_dir)), cwd=tmp_path)  # the total: 4 left
     assert f"Done loading Nerfstudio checkpoint from {ckpt_dir / f'step-{ITERS - 1:09d}.ckpt'}" in flat(proc.stdout)
     resumed = sorted((out / "mic" / "poro-nerfacto" / "run" / "nerfstudio_models").glob("step-*.ckpt"))
     assert [c.name for c in resumed] == [f"step-{ITERS + 3:09d}.ckpt"], "training continued after the loaded step"

@@ -1,5 +1,6 @@
 """Tier 4, wiring: SIGINT or SIGTERM during a real ns-train saves the last completed step and exits 128 + signal;
-ns-train --load-dir resumes from that checkpoint.
+ns-train --load-dir resumes from that checkpoint; SIGKILL during a checkpoint's write leaves the previous checkpoint
+loadable and the resume works beside the partial file.
 
 The run trains the bundled scene with nerfstudio's periodic checkpoints out of reach (``--steps-per-save`` 10^6), so
 the only checkpoint is the one the interrupt writes. No timing is asserted: the signal is sent once training has
@@ -48,7 +49,64 @@ def test_interrupt_saves_the_last_step_and_resumes(tmp_path: Path, sig: signal.S
     assert f"Saved step {step}" in flat(done.stdout)
     if sig != signal.SIGINT:
         return  # one resume is enough: the checkpoint is the same kind
-    resumed = run(train_cmd(tmp_path, 2, "--timestamp", "resumed", "--load-dir", str(ckpt_dir)), cwd=tmp_path)
+    # --max-num-iterations is the run's total: two iterations left after the restored step.
+    resumed = run(train_cmd(tmp_path, step + 3, "--timestamp", "resumed", "--load-dir", str(ckpt_dir)), cwd=tmp_path)
     assert "Done loading Nerfstudio checkpoint" in flat(resumed.stdout)
     final = tmp_path / "mic" / "poro-nerfacto" / "resumed" / "nerfstudio_models" / f"step-{step + 2:09d}.ckpt"
     assert final.is_file(), "two more steps after the restored one"
+
+
+def test_sigkill_during_a_save_keeps_the_last_whole_checkpoint_and_resumes(tmp_path: Path):
+    """SIGKILL a real ns-train the moment a checkpoint's temporary file exists (every step is a save step, so the
+    poll finds one within a few steps): the checkpoint folder holds only whole files, the newest of them loads, a
+    trainer built with --load-dir restores exactly its tensors (model, grid, optimisers, schedulers, scaler, step,
+    random state), and the same ns-train command with --load-dir resumes from it beside the partial file.
+
+    Without the temporary file (``torch.save`` straight onto ``step-N.ckpt``, as nerfstudio does) the kill leaves a
+    truncated ``step-N.ckpt`` in the folder, which --load-dir picks as the latest and fails to read."""
+    import yaml
+    from test_trainer import assert_same_state
+
+    cmd = train_cmd(tmp_path, 100_000, "--steps-per-save", "1", "--save-only-latest-checkpoint", "False")
+    env = dict(os.environ, PYTHONWARNINGS="ignore")
+    run_dir = tmp_path / "mic" / "poro-nerfacto" / "run"
+    ckpt_dir = run_dir / "nerfstudio_models"
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    try:
+        deadline = time.monotonic() + 300
+        while not list(run_dir.glob(".step-*.ckpt.partial")) or not list(ckpt_dir.glob("step-*.ckpt")):
+            assert proc.poll() is None, f"ns-train exited early:\n{proc.communicate()[0][-4000:]}"
+            assert time.monotonic() < deadline, "ns-train wrote no checkpoint within 300 s"
+            time.sleep(0.0005)
+        proc.kill()  # SIGKILL: no handler runs
+    finally:
+        proc.kill()
+        proc.communicate(timeout=60)
+    assert proc.returncode == -signal.SIGKILL
+    (partial,) = run_dir.glob(".step-*.ckpt.partial")  # killed while writing it: left behind, outside the folder
+    killed_step = int(partial.name[len(".step-") : -len(".ckpt.partial")])
+    ckpts = sorted(ckpt_dir.glob("step-*.ckpt"))
+    assert ckpts[-1].name == f"step-{killed_step - 1:09d}.ckpt", (ckpts, partial)
+    state = torch.load(ckpts[-1], map_location="cpu", weights_only=True)  # the newest whole checkpoint loads
+    assert state["step"] == killed_step - 1
+    for older in ckpts[:-1]:
+        torch.load(older, map_location="cpu", weights_only=True)
+
+    # The run's own config, as ns-train wrote it, with --load-dir: what a resumed run restores before its first step.
+    config = yaml.load((run_dir / "config.yml").read_text(), Loader=yaml.Loader)
+    config.load_dir, config.timestamp = ckpt_dir, "restored"
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    assert trainer._start_step == killed_step
+    assert_same_state(dict(trainer.pipeline.state_dict()), state["pipeline"], "pipeline")
+    assert_same_state({k: o.state_dict() for k, o in trainer.optimizers.optimizers.items()}, state["optimizers"], "optimizers")
+    assert_same_state({k: s.state_dict() for k, s in trainer.optimizers.schedulers.items()}, state["schedulers"], "schedulers")
+    assert_same_state(trainer.grad_scaler.state_dict(), state["scalers"], "scalers")
+    assert torch.equal(torch.get_rng_state(), state["rng"]["torch"])
+
+    # "Resume with the same command and --load-dir": the same run folder, where the partial file lies.
+    resumed = run(train_cmd(tmp_path, killed_step + 2, "--steps-per-save", "1", "--load-dir", str(ckpt_dir)),
+                  cwd=tmp_path)  # the total length: two iterations left
+    assert f"Done loading Nerfstudio checkpoint from {ckpts[-1]}" in flat(resumed.stdout)
+    assert (ckpt_dir / f"step-{killed_step + 1:09d}.ckpt").is_file(), "two more steps after the restored one"
+    assert not list(run_dir.glob(".step-*.ckpt.partial")), "the resumed run replaced the partial file"

@@ -324,3 +324,21 @@ def test_resume_names_what_the_checkpoint_lacks(tmp_path: Path, capsys):
     assert f"has no model entries {dropped} (1)" in out, out[-2000:]
     assert f"has no optimiser groups {group} (1)" in out
     assert "has no random state" in out
+
+
+def test_a_resumed_run_ends_at_the_uninterrupted_runs_last_step(tmp_path: Path, capsys):
+    """max_num_iterations is the run's total: resuming step 3's checkpoint of a 6-iteration run trains steps 4 and 5
+    (nerfstudio's loop would train 6 more, to step 9), and resuming its last checkpoint trains and writes nothing."""
+    a = tiny_trainer(tmp_path / "a")
+    a.train()
+    b = tiny_trainer(tmp_path / "b", load_dir=a.checkpoint_dir, load_step=3)
+    assert "Resuming at step 4 of 6: 2 iterations left" in " ".join(capsys.readouterr().out.split())
+    losses = record_losses(b)
+    b.train()
+    assert sorted(losses) == [4, 5]
+    assert sorted(p.name for p in b.checkpoint_dir.glob("*.ckpt")) == ["step-000000004.ckpt", "step-000000005.ckpt"]
+    c = tiny_trainer(tmp_path / "c", load_dir=a.checkpoint_dir)  # the latest: step 5
+    assert "nothing to train" in " ".join(capsys.readouterr().out.split())
+    losses = record_losses(c)
+    c.train()
+    assert losses == {} and not list(c.checkpoint_dir.glob("*.ckpt"))
