@@ -97,6 +97,9 @@ def _pipeline_worker(rank: int, init_file: Path, out: Path, sync: bool) -> None:
     config.pipeline.datamanager.train_num_rays_per_batch = 64
     model = config.pipeline.model
     model.num_levels, model.grid_resolution, model.delta0, model.occ_update_every = 4, 16, 0.05, 2
+    # No decay: each update keeps its own draws. With the default 0.95 the running max hides the ranks' different
+    # draws while rho falls early in training (0.95 x the last max beats every new value), grid sync or not.
+    model.occ_ema_decay = 0.0
     trainer = config.setup(local_rank=rank, world_size=WORLD)
     trainer.setup()
     trainer.train()  # steps 0-2: grid updates (warm-up, every cell at a jittered point) before steps 0 and 2

@@ -71,17 +71,19 @@ def test_sigkill_during_a_save_keeps_the_last_whole_checkpoint_and_resumes(tmp_p
     env = dict(os.environ, PYTHONWARNINGS="ignore")
     run_dir = tmp_path / "mic" / "poro-nerfacto" / "run"
     ckpt_dir = run_dir / "nerfstudio_models"
-    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    log = tmp_path / "killed.log"  # a file, not a pipe: nobody reads the output while the test polls
+    with open(log, "w") as out:
+        proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=out, stderr=subprocess.STDOUT, env=env)
     try:
         deadline = time.monotonic() + 300
         while not list(run_dir.glob(".step-*.ckpt.partial")) or not list(ckpt_dir.glob("step-*.ckpt")):
-            assert proc.poll() is None, f"ns-train exited early:\n{proc.communicate()[0][-4000:]}"
+            assert proc.poll() is None, f"ns-train exited early:\n{log.read_text()[-4000:]}"
             assert time.monotonic() < deadline, "ns-train wrote no checkpoint within 300 s"
             time.sleep(0.0005)
         proc.kill()  # SIGKILL: no handler runs
     finally:
         proc.kill()
-        proc.communicate(timeout=60)
+        proc.wait(timeout=60)
     assert proc.returncode == -signal.SIGKILL
     (partial,) = run_dir.glob(".step-*.ckpt.partial")  # killed while writing it: left behind, outside the folder
     killed_step = int(partial.name[len(".step-") : -len(".ckpt.partial")])
