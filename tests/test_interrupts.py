@@ -109,6 +109,8 @@ def test_sigkill_during_a_save_keeps_the_last_whole_checkpoint_and_resumes(tmp_p
     # "Resume with the same command and --load-dir": the same run folder, where the partial file lies.
     resumed = run(train_cmd(tmp_path, killed_step + 2, "--steps-per-save", "1", "--load-dir", str(ckpt_dir)),
                   cwd=tmp_path)  # the total length: two iterations left
-    assert f"Done loading Nerfstudio checkpoint from {ckpts[-1]}" in flat(resumed.stdout)
+    out = flat(resumed.stdout)
+    assert "Done loading Nerfstudio checkpoint from" in out and ckpts[-1].name in out.replace(" ", "")  # rich wraps
+    assert f"Resuming at step {killed_step} of {killed_step + 2}: 2 iterations left" in out
     assert (ckpt_dir / f"step-{killed_step + 1:09d}.ckpt").is_file(), "two more steps after the restored one"
     assert not list(run_dir.glob(".step-*.ckpt.partial")), "the resumed run replaced the partial file"
