@@ -1,0 +1,341 @@
+"""The browser test of ``ns-viewer``: system Chromium, headless, on a poro-nerfacto run; one command.
+
+    python tools/after_training/viewer_check.py --load-config outputs/mic/poro-nerfacto/main/config.yml \
+        --screenshot docs/viewer_mic.jpg
+
+What it does, and what it checks (each failure exits non-zero, naming the check):
+
+1. Starts ``ns-viewer --load-config CFG`` (through ``timed_viewer.py``: nerfstudio's entry point plus a frame log;
+   the browser is put on the first eval camera) and waits for its page (HTTP 200).
+2. Starts ``chromium --headless`` with WebGL on SwiftShader (the CPU) and a DevTools port, and drives it over the
+   DevTools protocol with ``websocket-client`` (a nerfstudio dependency): nothing is downloaded.
+3. Waits for the viewer's full-resolution (``high``) frame and screenshots the page. The viewport (the canvas) must
+   show the scene: its central square (the eval camera's vertical field of view; the viewer pads the sides) is
+   compared with the eval photo and with the frame the server sent. A blank or grey canvas fails both.
+4. Opens the viewer's "Output type" dropdown in the page and reads its options: ``depth``, ``accumulation`` and
+   ``samples_per_ray`` must be there; picks ``depth`` and checks that the canvas changes to a depth map.
+5. Drags the camera for ``--drag-seconds`` and reports the preview (``low_move``) frames: resolution, model time and
+   frame rate; then the ``high`` frame's time.
+
+Prints a Markdown summary (and writes it to ``--summary`` if given). Run it under the CPU lock: it renders.
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import io
+import json
+import os
+import shutil
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import websocket
+from PIL import Image
+
+HERE = Path(__file__).resolve().parent
+REQUIRED_OUTPUTS = ("depth", "accumulation", "samples_per_ray")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_http(url: str, timeout: float) -> float:
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        try:
+            with urllib.request.urlopen(url, timeout=2) as r:
+                if r.status == 200:
+                    return time.time() - t0
+        except OSError:
+            pass
+        time.sleep(0.5)
+    raise SystemExit(f"FAIL: {url} did not answer 200 within {timeout} s")
+
+
+class DevTools:
+    """A minimal Chrome DevTools protocol client: one page, blocking calls."""
+
+    def __init__(self, port: int, timeout: float = 60):
+        t0 = time.time()
+        while True:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=2) as r:
+                    pages = [t for t in json.load(r) if t["type"] == "page"]
+                if pages:
+                    break
+            except OSError:
+                pass
+            if time.time() - t0 > timeout:
+                raise SystemExit("FAIL: chromium's DevTools port did not open")
+            time.sleep(0.5)
+        self.ws = websocket.create_connection(pages[0]["webSocketDebuggerUrl"], timeout=120, suppress_origin=True)
+        self.next_id = 0
+
+    def call(self, method: str, **params):
+        self.next_id += 1
+        self.ws.send(json.dumps({"id": self.next_id, "method": method, "params": params}))
+        while True:
+            msg = json.loads(self.ws.recv())
+            if msg.get("id") == self.next_id:
+                if "error" in msg:
+                    raise RuntimeError(f"{method}: {msg['error']}")
+                return msg["result"]
+
+    def js(self, expression: str):
+        result = self.call("Runtime.evaluate", expression=expression, returnByValue=True, awaitPromise=True)
+        if "exceptionDetails" in result:
+            raise RuntimeError(f"page script failed: {result['exceptionDetails']}")
+        return result["result"].get("value")
+
+    def screenshot(self) -> Image.Image:
+        data = self.call("Page.captureScreenshot", format="png")["data"]
+        return Image.open(io.BytesIO(base64.b64decode(data))).convert("RGB")
+
+
+def read_frames(log: Path) -> list[dict]:
+    if not log.exists():
+        return []
+    return [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+
+
+def wait_frame(log: Path, predicate, timeout: float, after: int = 0) -> dict:
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        for frame in read_frames(log)[after:]:
+            if "state" in frame and predicate(frame):
+                return frame
+        time.sleep(0.25)
+    raise SystemExit(f"FAIL: no matching viewer frame within {timeout} s (frames so far: {len(read_frames(log))})")
+
+
+def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
+    err = (a - b) ** 2
+    mse = err[mask].mean() if mask is not None else err.mean()
+    return float(10 * np.log10(1.0 / max(mse, 1e-10)))
+
+
+def centre_square(img: np.ndarray, size: int) -> np.ndarray:
+    """The central ``h x h`` square of an ``[h, w, 3]`` image (w >= h), resized to ``size x size``, in [0, 1]."""
+    h, w = img.shape[:2]
+    x0 = (w - h) // 2
+    crop = Image.fromarray((np.clip(img, 0, 1) * 255).astype(np.uint8)[:, x0 : x0 + h])
+    return np.asarray(crop.resize((size, size), Image.LANCZOS), dtype=np.float32) / 255
+
+
+CANVAS_RECT = """(() => {
+  const cs = [...document.querySelectorAll('canvas')].map(c => c.getBoundingClientRect())
+    .filter(r => r.width > 0).sort((a, b) => b.width * b.height - a.width * a.height);
+  return cs.length ? {x: cs[0].x, y: cs[0].y, w: cs[0].width, h: cs[0].height} : null; })()"""
+
+# Mantine's Select (viser's dropdown) is a read-only input showing the current value; its options are rendered
+# (role=option) only while it is open.
+OPEN_DROPDOWN = """(async () => {
+  const inputs = [...document.querySelectorAll('input')].filter(e => e.value === %s);
+  if (!inputs.length) return null;
+  inputs[0].scrollIntoView(); inputs[0].click();
+  await new Promise(r => setTimeout(r, 1000));
+  const list = document.getElementById(inputs[0].getAttribute('aria-controls')) || document;
+  return [...list.querySelectorAll('[role=option]')].map(o => o.textContent.trim()); })()"""
+
+# Viser's slider has a number box beside it: focus it and select its text, then type into it (Input.insertText).
+FOCUS_NUMBER = """(() => {
+  const i = [...document.querySelectorAll('input')].find(e => e.value === %s);
+  if (!i) return false;
+  i.focus(); i.select(); return true; })()"""
+
+PICK_OPTION = """(async () => {
+  const o = [...document.querySelectorAll('[role=option]')].find(o => o.textContent.trim() === %s);
+  if (!o) return false;
+  for (const t of ['pointerdown', 'mousedown', 'pointerup', 'mouseup', 'click'])
+    o.dispatchEvent(new MouseEvent(t, {bubbles: true}));
+  return true; })()"""
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--load-config", type=Path, required=True)
+    parser.add_argument("--screenshot", type=Path, required=True, help="where the RGB screenshot goes (.jpg/.png)")
+    parser.add_argument("--depth-screenshot", type=Path, help="also save the page with the depth output")
+    parser.add_argument("--summary", type=Path, help="write the Markdown summary here too")
+    parser.add_argument("--window", default="1200,800", help="browser window size, W,H")
+    parser.add_argument("--drag-seconds", type=float, default=15.0)
+    parser.add_argument("--chromium", default=shutil.which("chromium") or shutil.which("chromium-browser"))
+    args = parser.parse_args()
+    if not args.chromium:
+        raise SystemExit("FAIL: no chromium on PATH (Debian: apt-get install chromium); pass --chromium")
+    if not args.load_config.is_file():
+        raise SystemExit(f"FAIL: --load-config {args.load_config} is not a file (a run's config.yml)")
+
+    work = Path(tempfile.mkdtemp(prefix="viewer_check_"))
+    log = work / "frames.jsonl"
+    port, devtools_port = free_port(), free_port()
+    env = dict(os.environ, VIEWER_FRAME_LOG=str(log))
+    t_start = time.time()
+    server = subprocess.Popen(
+        [sys.executable, str(HERE / "timed_viewer.py"), "--load-config", str(args.load_config),
+         "--viewer.websocket-port", str(port)],
+        env=env, stdout=open(work / "viewer.log", "w"), stderr=subprocess.STDOUT, start_new_session=True,
+    )  # fmt: skip
+    browser = None
+    lines = []
+    try:
+        wait_http(f"http://127.0.0.1:{port}/", 180)
+        lines.append(f"- ns-viewer served its page (HTTP 200) {time.time() - t_start:.0f} s after it started")
+        browser = subprocess.Popen(
+            [args.chromium, "--headless=new", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+             "--ignore-gpu-blocklist", "--remote-allow-origins=*", f"--window-size={args.window}", f"--remote-debugging-port={devtools_port}",
+             f"--user-data-dir={work / 'chromium'}", "--no-first-run", "about:blank"],
+            stdout=open(work / "chromium.log", "w"), stderr=subprocess.STDOUT, start_new_session=True,
+        )  # fmt: skip
+        dt = DevTools(devtools_port)
+        dt.call("Page.enable")
+        dt.call("Page.navigate", url=f"http://127.0.0.1:{port}/")
+        webgl = dt.js("!!document.createElement('canvas').getContext('webgl2')")
+        if not webgl:
+            raise SystemExit("FAIL: no WebGL2 in headless chromium (SwiftShader flags ignored?)")
+
+        # 3. the resting frame, compared with the photo and with what the server sent
+        high = wait_frame(log, lambda f: f["state"] == "high" and f["output"] == "rgb", 300)
+        time.sleep(3)  # the JPEG's trip to the page and its upload to WebGL
+        camera = next(r for r in read_frames(log) if "camera_image" in r)
+        shot = dt.screenshot()
+        rect = dt.js(CANVAS_RECT)
+        if rect is None:
+            raise SystemExit("FAIL: the page has no canvas")
+        # The control panel covers the canvas's right side; the viewport is the part left of it, whose aspect the
+        # viewer matches (it pads its frame to the browser camera's aspect): width = height * frame aspect.
+        width = min(rect["w"], rect["h"] * high["width"] / high["height"])
+        box = tuple(round(v) for v in (rect["x"], rect["y"], rect["x"] + width, rect["y"] + rect["h"]))
+        canvas = np.asarray(shot.crop(box), dtype=np.float32) / 255
+        photo = Image.open(camera["camera_image"]).convert("RGBA")
+        rgba = np.asarray(photo, dtype=np.float32) / 255
+        alpha = rgba[..., 3:]
+        photo_rgb = rgba[..., :3] * alpha + (1 - alpha)  # on white, as poro-nerfacto renders bounded scenes
+        size = photo.size[1]
+        seen = centre_square(canvas, size)
+        sent = centre_square(np.load(work / "last_high_rgb.npy"), size)
+        mask = alpha[..., 0] > 0.5
+        checks = {
+            "canvas vs photo, PSNR on the object (alpha > 0.5)": psnr(seen, photo_rgb, mask),
+            "canvas vs photo, PSNR on the whole view": psnr(seen, photo_rgb),
+            "canvas vs the frame the server sent, PSNR": psnr(seen, sent),
+            "a blank white canvas vs photo, PSNR on the object (for scale)": psnr(np.ones_like(seen), photo_rgb, mask),
+        }
+        lines.append(f"- browser window {args.window}, canvas {box[2] - box[0]}x{box[3] - box[1]} px; "
+                     f"resting frame {high['width']}x{high['height']} px")  # fmt: skip
+        lines += [f"- {k}: {v:.2f} dB" for k, v in checks.items()]
+        shot.save(args.screenshot, quality=85) if args.screenshot.suffix.lower() in (".jpg", ".jpeg") else shot.save(
+            args.screenshot, optimize=True
+        )
+        # 15 dB on the object: a blank canvas scores ~4 dB there (the "for scale" line), the README's run ~22 dB
+        # (the model, then JPEG at quality 90, the browser's upscaling to the viewport and the crop's +-1 px).
+        failures = []
+        if checks["canvas vs photo, PSNR on the object (alpha > 0.5)"] < 15:
+            failures.append("the canvas does not show the scene (object PSNR vs the photo < 15 dB)")
+        if checks["canvas vs the frame the server sent, PSNR"] < 20:
+            failures.append("the canvas is not the frame the viewer rendered (PSNR < 20 dB)")
+
+        # 4. the output dropdown
+        options = dt.js(OPEN_DROPDOWN % json.dumps("rgb"))
+        lines.append(f"- Output type options: {options}")
+        missing = [o for o in REQUIRED_OUTPUTS if not options or o not in options]
+        if missing:
+            failures.append(f"the Output type dropdown lacks {missing}")
+        else:
+            n = len(read_frames(log))
+            if not dt.js(PICK_OPTION % json.dumps("depth")):
+                failures.append("could not pick 'depth' in the dropdown")
+            else:
+                depth_frame = wait_frame(log, lambda f: f["output"] == "depth" and f["state"] == "high", 120, after=n)
+                time.sleep(3)
+                depth_shot = dt.screenshot()
+                depth_canvas = np.asarray(depth_shot.crop(box), dtype=np.float32) / 255
+                diff = float(np.abs(centre_square(depth_canvas, size) - seen)[mask].mean())
+                lines.append(f"- depth picked: server rendered 'depth' ({depth_frame['width']}x"
+                             f"{depth_frame['height']}); mean change of the object's pixels {diff:.3f}")  # fmt: skip
+                if diff < 0.05:
+                    failures.append("picking 'depth' did not change the canvas")
+                if args.depth_screenshot:
+                    depth_shot.save(args.depth_screenshot, quality=85)
+            dt.js(OPEN_DROPDOWN % json.dumps("depth"))
+            dt.js(PICK_OPTION % json.dumps("rgb"))
+
+        # 5. the preview while the camera moves
+        n = len(read_frames(log))
+        cx, cy = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
+        dt.call("Input.dispatchMouseEvent", type="mousePressed", x=cx, y=cy, button="left", clickCount=1)
+        t0 = time.time()
+        step = 0
+        while time.time() - t0 < args.drag_seconds:
+            step += 1
+            dt.call("Input.dispatchMouseEvent", type="mouseMoved", x=cx + 150 * np.sin(step / 20), y=cy, button="left",
+                    buttons=1)  # fmt: skip
+            time.sleep(0.03)
+        dt.call("Input.dispatchMouseEvent", type="mouseReleased", x=cx, y=cy, button="left", clickCount=1)
+        drag = time.time() - t0
+        final = wait_frame(log, lambda f: f["state"] == "high", 120, after=n)
+        moving = [f for f in read_frames(log)[n:] if f.get("state") == "low_move"]
+        if not moving:
+            failures.append("dragging the canvas rendered no preview frames")
+        else:
+            res = statistics.mode(f"{f['width']}x{f['height']}" for f in moving)
+            lines.append(
+                f"- preview while dragging ({drag:.0f} s): {len(moving)} frames, {len(moving) / drag:.1f} frames/s; "
+                f"resolution {res} (most frames; range {min(f['height'] for f in moving)}-"
+                f"{max(f['height'] for f in moving)} px high); model time per frame median "
+                f"{statistics.median(f['render_s'] for f in moving) * 1000:.0f} ms, colour map + JPEG "
+                f"{statistics.median(f['send_s'] for f in moving) * 1000:.0f} ms"
+            )
+        lines.append(f"- resting frame after the drag: {final['width']}x{final['height']}, model time "
+                     f"{final['render_s']:.2f} s")  # fmt: skip
+
+        # the resting frame at a 200 px "Max res"
+        n = len(read_frames(log))
+        if dt.js(FOCUS_NUMBER % json.dumps(str(max(final["width"], final["height"])))):
+            dt.call("Input.insertText", text="200")
+            for kind in ("keyDown", "keyUp"):
+                dt.call("Input.dispatchKeyEvent", type=kind, key="Enter", code="Enter", windowsVirtualKeyCode=13)
+            dt.js("document.activeElement.blur()")
+            try:
+                small = wait_frame(log, lambda f: f["state"] == "high" and max(f["width"], f["height"]) < 512, 60,
+                                   after=n)  # fmt: skip
+                lines.append(f"- typed 200 into Max res: resting frame {small['width']}x{small['height']}, model time "
+                             f"{small['render_s']:.2f} s")  # fmt: skip
+            except SystemExit:
+                lines.append("- typing 200 into Max res rendered no smaller frame (not a failure: the slider's box "
+                             "did not take the typed value)")  # fmt: skip
+        else:
+            lines.append("- found no Max res box to type into")
+        summary = "\n".join(lines)
+        print(summary)
+        if args.summary:
+            args.summary.write_text(summary + "\n")
+        if failures:
+            raise SystemExit("FAIL: " + "; ".join(failures))
+        print("PASS")
+    finally:
+        for proc in (browser, server):
+            if proc is not None and proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGTERM)
+                try:
+                    proc.wait(10)
+                except subprocess.TimeoutExpired:
+                    os.killpg(proc.pid, signal.SIGKILL)
+        print(f"logs in {work}")
+
+
+if __name__ == "__main__":
+    main()
