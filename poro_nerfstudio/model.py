@@ -86,6 +86,7 @@ class PoroNerfactoModel(Model):
         self.max_samples_per_ray = self._per_scene(cfg.max_samples_per_ray, 0, 48)
         self.eval_normals = self._per_scene(cfg.eval_normals, True, False)
         self.max_res = self._per_scene(cfg.max_res, 1024, 512)
+        self.distortion_loss_mult = self._per_scene(cfg.distortion_loss_mult, 0.0, 0.002)
         use_appearance = cfg.use_appearance_embedding
         camera_mode = cfg.camera_optimizer_mode
         if camera_mode == "auto":
@@ -374,13 +375,13 @@ class PoroNerfactoModel(Model):
                 eps=self.config.mle_eps,
             )
             loss_dict = {"mle_loss": per_ray.mean()}
-        if self.training and self.config.distortion_loss_mult > 0:
+        if self.training and self.distortion_loss_mult > 0:
             spacing = lambda t: regularizers.piecewise_spacing(t, self.near_plane, self.config.far_plane)  # noqa: E731
             per_ray = regularizers.distortion_loss_packed(
                 samples["weights"], spacing(samples["t_starts"]), spacing(samples["t_ends"]), samples["ray_indices"],
                 samples["num_rays"],
             )
-            loss_dict["distortion_loss"] = self.config.distortion_loss_mult * per_ray.mean()
+            loss_dict["distortion_loss"] = self.distortion_loss_mult * per_ray.mean()
         if self.training:
             self.camera_optimizer.get_loss_dict(loss_dict)
         return loss_dict

@@ -45,6 +45,7 @@ class PoroNerfactoModelConfig(ModelConfig):
     ``max_samples_per_ray``           0 (no budget)        48                    horns: 10 s per step without it
     ``eval_normals`` (exports)        on                   off                   render cost (docs/after_training.md)
     ``max_res`` (hash grid)           1024                 512                   dtu_scan65 +2.3 dB, horns +0.1 at 300 s
+    ``distortion_loss_mult``          0                    0.002 (nerfacto's)    dtu_scan65 +0.7/+1.7, horns +0.1 at 300 s
     ================================  ===================  ====================  ==========================================
 
     The training length follows the data too (``PoroTrainerConfig.train_epochs``).
@@ -174,10 +175,12 @@ class PoroNerfactoModelConfig(ModelConfig):
     scenes (nerfacto's number of NeRF samples), 0 for bounded ones (their grid carves within seconds)."""
     early_stop_eps: float = 1e-4
     """Drop the samples after a ray's transmittance falls below this (nerfacc's early-stop value). 0 disables it."""
-    distortion_loss_mult: float = 0.0
+    distortion_loss_mult: Optional[float] = None
     """Weight of mip-NeRF 360's distortion loss on the composited samples (:mod:`poro_nerfstudio.regularizers`),
-    which gathers each ray's weight into a short interval. 0: off. nerfacto uses 0.002; on dtu_scan65 it lowered
-    the evaluated samples per ray by ~5% at 100-150 steps, at the same training PSNR (docs/real_captures.md)."""
+    which gathers each ray's weight into a short interval. 0: off. None: 0 for bounded scenes, 0.002 (nerfacto's)
+    for unbounded ones, where it raised test PSNR at 300 s in every paired run: dtu_scan65 +1.67 dB (seed 44) and
+    +0.7 dB (seed 42, ``max_res`` 1024), horns +0.14 dB (seed 44), with fewer evaluated samples per ray
+    (benchmarks/results/real_s44_*.md, real.md; docs/real_captures.md)."""
     # -- outputs after training
     eval_normals: Optional[bool] = None
     """Outside training, also output "normals" (the porosity logit's gradient at each ray's expected termination
@@ -244,7 +247,7 @@ class PoroNerfactoModelConfig(ModelConfig):
             raise ValueError(f"--pipeline.model.init-accumulation must be in (0, 1), got {self.init_accumulation}.")
         if self.min_weight is not None and not 0 <= self.min_weight < 1:
             raise ValueError(f"--pipeline.model.min-weight must be in [0, 1), got {self.min_weight}; try 1e-3.")
-        if not self.distortion_loss_mult >= 0:
+        if self.distortion_loss_mult is not None and not self.distortion_loss_mult >= 0:
             raise ValueError(f"--pipeline.model.distortion-loss-mult must be >= 0, got {self.distortion_loss_mult}.")
         if not 0 <= self.early_stop_eps < 1:
             raise ValueError(f"--pipeline.model.early-stop-eps must be in [0, 1), got {self.early_stop_eps}.")

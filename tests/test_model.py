@@ -166,13 +166,13 @@ def test_per_scene_defaults(bounded):
     expected = (
         dict(background_color="white", min_weight=0.0, distortion_loss_mult=0.0, cone_angle=0.0, levels=1)
         if bounded
-        else dict(background_color="random", min_weight=1e-3, distortion_loss_mult=0.0, cone_angle=1 / 256, levels=4)
+        else dict(background_color="random", min_weight=1e-3, distortion_loss_mult=0.002, cone_angle=1 / 256, levels=4)
     )
     assert model.max_samples_per_ray == (0 if bounded else 48)
     assert model.eval_normals == bounded  # export outputs: off where whole-image renders are the slow part
     assert model.field.encoding.max_res == (1024 if bounded else 512)
     got = dict(background_color=model.background_color, min_weight=model.min_weight,
-               distortion_loss_mult=model.config.distortion_loss_mult, cone_angle=model.cone_angle,
+               distortion_loss_mult=model.distortion_loss_mult, cone_angle=model.cone_angle,
                levels=model.occupancy_grid.levels)  # fmt: skip
     assert got == expected
     assert (model.field.spatial_distortion is None) == bounded
