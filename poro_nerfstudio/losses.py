@@ -43,6 +43,7 @@ Where it breaks:
   checks both (one device sync) and raises ``ValueError``.
 - ``tau`` comes from ``transmittance.tau_from_logits`` (torch's ``softplus``, linear above ``a = 20``): in float64
   it is off by ``e^-a <= 2e-9`` for ``20 < a < 37``, a relative error below 1e-10 of the costs it enters.
+  ``-log rho_i`` comes from ``stop_probability.neg_log_rho_from_logits``, exact at both ends.
 """
 
 from __future__ import annotations
@@ -56,6 +57,7 @@ from jaxtyping import Float, Int
 from torch import Tensor
 
 from poro_nerfstudio.scan import exclusive_cumsum_packed
+from poro_nerfstudio.stop_probability import SOFTPLUS_THRESHOLD, neg_log_rho_from_logits
 from poro_nerfstudio.transmittance import tau_from_logits
 
 DEFAULT_EPS = 1e-3
@@ -72,28 +74,6 @@ DEFAULT_TEMP = 1.0
 """Soft-minimum temperature. 1 is the exact mixture likelihood, which gives every event a gradient in proportion
 to its posterior; the proposal's hard minimum (``temp -> 0``) trains one event per ray and cannot pull weight
 towards a surface that is not yet the best event."""
-
-_LOG_TINY = -40.0
-"""Below ``log(tau) = -40`` (``tau < 4.2e-18``), ``-log(1 - exp(-tau)) = -log(tau) + tau / 2 + O(tau^2)`` is
-``-log(tau)`` to 2e-18 absolute, below float64's resolution at 40 (7e-15); and ``log(softplus(a)) = a`` to
-``e^a / 2``. -40 is far above float32's subnormal range (``e^-87``), so ``tau`` never underflows on the exact
-branch."""
-
-_SOFTPLUS_THRESHOLD = 40.0
-"""``softplus(x)`` is returned as ``x`` above this. torch's default, 20, drops ``e^-20 = 2e-9``: far above
-float64's resolution at 20 (3.6e-15), so ``-log rho = softplus(-a)`` of a nearly empty sample (``a < -20``)
-was off by up to 2e-9 in float64. At 40 the dropped ``e^-40 = 4e-18`` is below float64's resolution at 40
-(7e-15). float16 / bfloat16 do not overflow in ``exp(x)`` for ``x < 40`` (checked on CPU; the losses compute
-in float32 or wider anyway)."""
-
-
-def _softplus(x: Tensor) -> Tensor:
-    return F.softplus(x, beta=1.0, threshold=_SOFTPLUS_THRESHOLD)
-
-
-_LOG2 = math.log(2.0)
-"""Switch point of ``log1mexp`` (Maechler 2012): ``expm1`` form below it, ``log1p`` form above it."""
-
 
 def _positive_float(name: str, value: float, hint: str, upper: float = math.inf) -> None:
     """Raise TypeError / ValueError unless ``0 < value < upper`` is a finite real number."""
@@ -129,20 +109,40 @@ def _check_temp(temp: float, dtype: torch.dtype) -> None:
         )
 
 
-def _check_colours(gt_rgb: Tensor, background: Tensor, batch_shape: tuple) -> None:
-    """Raise ValueError unless ``gt_rgb`` is ``[*bs, 3]`` and ``background`` is ``[*bs, 3]`` or ``[3]``."""
-    if tuple(gt_rgb.shape) != (*batch_shape, 3):
+def _check_packed(
+    logits: Tensor,
+    colour_logits: Tensor,
+    gt_rgb: Tensor,
+    background: Tensor,
+    ray_indices: Tensor,
+    num_rays: int,
+    deltas: Optional[Tensor],
+) -> None:
+    """Raise ValueError for packed MLE inputs of the wrong shape or type, naming the argument and the fix."""
+    if logits.dim() != 1:
         raise ValueError(
-            f"gt_rgb must have shape {(*batch_shape, 3)} (one RGB per ray); got {tuple(gt_rgb.shape)}. "
+            f"logits must be packed, shape (total_samples,); got {tuple(logits.shape)}. "
+            "Pack [num_rays, num_samples] samples first: flatten them and give each its ray index (nerfacc's layout)."
+        )
+    if tuple(colour_logits.shape) != (logits.shape[0], 3):
+        raise ValueError(
+            f"colour_logits must have shape ({logits.shape[0]}, 3) (pre-sigmoid RGB per sample); "
+            f"got {tuple(colour_logits.shape)}."
+        )
+    if tuple(ray_indices.shape) != tuple(logits.shape) or ray_indices.dtype.is_floating_point:
+        raise ValueError(
+            f"ray_indices must be an integer tensor of shape {tuple(logits.shape)}; got "
+            f"{ray_indices.dtype} {tuple(ray_indices.shape)}."
+        )
+    if not isinstance(num_rays, int) or num_rays < 0:
+        raise ValueError(f"num_rays must be an int >= 0 (gt_rgb.shape[0]); got {num_rays!r}.")
+    if tuple(gt_rgb.shape) != (num_rays, 3):
+        raise ValueError(
+            f"gt_rgb must have shape {(num_rays, 3)} (one RGB per ray); got {tuple(gt_rgb.shape)}. "
             "Drop an alpha channel before the loss (gt_rgb[..., :3] after blending)."
         )
-    if tuple(background.shape) not in ((3,), (*batch_shape, 3)):
-        raise ValueError(
-            f"background must have shape (3,) or {(*batch_shape, 3)}; got {tuple(background.shape)}."
-        )
-
-
-def _check_deltas(deltas: Optional[Tensor], logits: Tensor) -> None:
+    if tuple(background.shape) not in ((3,), (num_rays, 3)):
+        raise ValueError(f"background must have shape (3,) or {(num_rays, 3)}; got {tuple(background.shape)}.")
     if deltas is not None and deltas.shape != logits.shape:
         raise ValueError(
             f"deltas must have the shape of logits, {tuple(logits.shape)}; got {tuple(deltas.shape)}. "
@@ -169,59 +169,6 @@ def colour_logits_from_rgb(rgb: Float[Tensor, "*bs 3"], eps: float = DEFAULT_EPS
     Where it breaks: the clamp has zero gradient outside ``[eps, 1 - eps]`` (the target is data, so no loss).
     """
     return torch.logit(rgb.clamp(eps, 1.0 - eps))
-
-
-def log_softplus(logits: Float[Tensor, "*shape"]) -> Float[Tensor, "*shape"]:
-    """``log(softplus(a)) = log(log(1 + e^a))``, finite for every finite ``a``.
-
-    .. math::
-
-        \\log \\operatorname{softplus}(a) = \\begin{cases} a & a < -40 \\\\
-        \\log \\log(1 + e^a) & \\text{otherwise} \\end{cases}
-
-    Example: ``a = 0`` gives ``log(log 2) = -0.366513``; ``a = -1e4`` gives ``-1e4`` where the literal form
-    is ``log(0) = -inf`` in float32 and float64. The branch error is ``e^a / 2 < 3e-18``.
-    """
-    direct = torch.log(_softplus(logits.clamp_min(_LOG_TINY)))
-    return torch.where(logits < _LOG_TINY, logits, direct)
-
-
-def _log1mexp(x: Tensor) -> Tensor:
-    """``log(1 - exp(-x))`` for ``x > 0``, accurate at both ends (Maechler 2012); each branch sees a safe input
-    so that ``torch.where`` never multiplies an infinite gradient by zero."""
-    small = torch.log(-torch.expm1(-x.clamp_max(_LOG2)))
-    large = torch.log1p(-torch.exp(-x.clamp_min(_LOG2)))
-    return torch.where(x < _LOG2, small, large)
-
-
-def neg_log_rho_from_logits(
-    logits: Float[Tensor, "*shape"], deltas: Optional[Float[Tensor, "*shape"]] = None, delta0: float = 1.0
-) -> Float[Tensor, "*shape"]:
-    """Stop surprise ``-log rho_i`` of the step-aware porosity, without ``log(0)``.
-
-    .. math::
-
-        -\\log \\rho_i = -\\log\\big(1 - e^{-\\tau_i}\\big), \\qquad
-        \\tau_i = \\frac{\\delta_i}{\\delta_0} \\operatorname{softplus}(a_i)
-
-    At ``delta_i == delta0`` (or ``deltas=None``) this is ``softplus(-a_i)`` exactly, and that form is used.
-    Otherwise, where ``log tau = log(delta / delta0) + log_softplus(a) < -40``, ``-log rho = -log tau`` (error
-    ``tau / 2``); above it ``log1mexp(tau)``. Examples: ``a = 0`` at ``delta0`` gives
-    ``log 2 = 0.693147``; ``a = 0, delta = delta0 / 2`` gives ``-log(1 - 2^-0.5) = 1.227947``; ``a = -1e4``
-    gives ``1e4 - log(delta / delta0)`` where the literal form is ``+inf``; ``a = +1e4`` gives 0.
-
-    Where it breaks: ``deltas == 0`` gives ``+inf`` (an impossible event, see the module docstring).
-    """
-    if deltas is None:
-        return _softplus(-logits)
-    ratio = deltas / delta0
-    log_tau = torch.log(ratio) + log_softplus(logits)
-    tiny = log_tau < _LOG_TINY
-    # tau itself, not exp(log_tau): the round trip through log puts a few ulps of log(tau) into tau, which
-    # -log rho ~ e^-tau turns into a 1e-5 relative error at a = 55 in float32. The placeholder 1.0 keeps
-    # log1mexp's gradient finite where tau underflows (that branch is not selected there).
-    tau = torch.where(tiny, torch.ones_like(log_tau), ratio * _softplus(logits))
-    return torch.where(tiny, -log_tau, -_log1mexp(tau))
 
 
 def _segment_logsumexp_with_extra(
@@ -308,25 +255,7 @@ def mle_loss(
         eps: colour clamp, ``0 < eps < 0.5``.
     """
     _check_hyper(temp, s, eps, delta0)
-    if logits.dim() != 1:
-        raise ValueError(
-            f"logits must be packed, shape (total_samples,); got {tuple(logits.shape)}. "
-            "For [num_rays, num_samples] use mle_loss_batched."
-        )
-    if tuple(colour_logits.shape) != (logits.shape[0], 3):
-        raise ValueError(
-            f"colour_logits must have shape ({logits.shape[0]}, 3) (pre-sigmoid RGB per sample); "
-            f"got {tuple(colour_logits.shape)}."
-        )
-    if tuple(ray_indices.shape) != tuple(logits.shape) or ray_indices.dtype.is_floating_point:
-        raise ValueError(
-            f"ray_indices must be an integer tensor of shape {tuple(logits.shape)}; got "
-            f"{ray_indices.dtype} {tuple(ray_indices.shape)}."
-        )
-    if not isinstance(num_rays, int) or num_rays < 0:
-        raise ValueError(f"num_rays must be an int >= 0 (gt_rgb.shape[0]); got {num_rays!r}.")
-    _check_colours(gt_rgb, background, (num_rays,))
-    _check_deltas(deltas, logits)
+    _check_packed(logits, colour_logits, gt_rgb, background, ray_indices, num_rays, deltas)
 
     dtype = _compute_dtype(logits, colour_logits, gt_rgb, background)
     _check_temp(temp, dtype)
@@ -355,64 +284,6 @@ def mle_loss(
         -(stop_cost - m[ray_indices]) / temp, -(escape_cost - m) / temp, ray_indices, num_rays
     )
     return m - temp * shifted
-
-
-def _exclusive_cumsum_batched(values: Float[Tensor, "*bs num_samples"]) -> Float[Tensor, "*bs num_samples"]:
-    """``sum_{j<i} values_j`` along the last dim, as a shifted inclusive cumsum (a padded cat), not
-    ``cumsum - values``: the difference form cancels catastrophically after a saturated sample (``1e4 + 0.1 -
-    1e4`` keeps one digit of 0.1 in float32)."""
-    inclusive = torch.cumsum(values, dim=-1)
-    return torch.cat([torch.zeros_like(values[..., :1]), inclusive[..., :-1]], dim=-1)
-
-
-def mle_loss_batched(
-    logits: Float[Tensor, "*bs num_samples"],
-    colour_logits: Float[Tensor, "*bs num_samples 3"],
-    gt_rgb: Float[Tensor, "*bs 3"],
-    background: Union[Float[Tensor, "*bs 3"], Float[Tensor, "3"]],
-    deltas: Optional[Float[Tensor, "*bs num_samples"]] = None,
-    delta0: float = 1.0,
-    temp: float = DEFAULT_TEMP,
-    s: float = DEFAULT_S,
-    eps: float = DEFAULT_EPS,
-) -> Float[Tensor, "*bs"]:
-    """Per-ray event MLE loss on batched samples (``*bs`` is usually ``num_rays``); equals :func:`mle_loss` on
-    the same samples packed. The equations, defaults and caveats are those of :func:`mle_loss`.
-
-    Example: ``mle_loss_batched(torch.zeros(1, 2), torch.tensor([[[0., 0, 0], [1, 1, 1]]]),
-    torch.full((1, 3), 0.5), torch.ones(3))`` is ``[0.587378]`` (the module docstring's worked example).
-    """
-    _check_hyper(temp, s, eps, delta0)
-    if logits.dim() < 1:
-        raise ValueError("logits must have shape (*bs, num_samples); got a scalar.")
-    batch_shape = tuple(logits.shape[:-1])
-    if tuple(colour_logits.shape) != (*logits.shape, 3):
-        raise ValueError(
-            f"colour_logits must have shape {(*logits.shape, 3)} (pre-sigmoid RGB per sample); "
-            f"got {tuple(colour_logits.shape)}."
-        )
-    _check_colours(gt_rgb, background, batch_shape)
-    _check_deltas(deltas, logits)
-
-    dtype = _compute_dtype(logits, colour_logits, gt_rgb, background)
-    _check_temp(temp, dtype)
-    logits, colour_logits = logits.to(dtype), colour_logits.to(dtype)
-    deltas = None if deltas is None else deltas.to(dtype)
-
-    tau = tau_from_logits(logits, deltas, delta0)
-    z = colour_logits_from_rgb(gt_rgb.to(dtype), eps)
-    z_bg = colour_logits_from_rgb(background.to(dtype), eps).expand(*batch_shape, 3)
-    inv_two_s2 = 1.0 / (2.0 * s * s)
-
-    stop_cost = (
-        (z[..., None, :] - colour_logits).square().sum(-1) * inv_two_s2
-        + neg_log_rho_from_logits(logits, deltas, delta0)
-        + _exclusive_cumsum_batched(tau)
-    )
-    escape_cost = (z - z_bg).square().sum(-1) * inv_two_s2 + tau.sum(-1)
-    costs = torch.cat([stop_cost, escape_cost[..., None]], dim=-1)
-    m = costs.detach().amin(dim=-1, keepdim=True)  # the shift of mle_loss: no -inf / -inf when temp is tiny
-    return m[..., 0] - temp * torch.logsumexp(-(costs - m) / temp, dim=-1)
 
 
 def reference_mle_loss(
@@ -451,7 +322,7 @@ def reference_mle_loss(
         log_transmittance = torch.zeros((), dtype=f64, device=a.device)
         costs = []
         for i in torch.nonzero(ray_indices == r).flatten().tolist():
-            tau_i = (d[i] / delta0) * _softplus(a[i])
+            tau_i = (d[i] / delta0) * F.softplus(a[i], beta=1.0, threshold=SOFTPLUS_THRESHOLD)
             rho_i = -torch.expm1(-tau_i)
             log_w_i = torch.log(rho_i) + log_transmittance
             colour_cost = ((z[r] - u[i]) ** 2).sum() / (2.0 * s**2)

@@ -60,7 +60,7 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from poro_nerfstudio.compositing import DEPTH_EPS, accumulate_along_rays, composite_rgb, expected_depth
-from poro_nerfstudio.losses import DEFAULT_EPS, mle_loss, mle_loss_batched, reference_mle_loss
+from poro_nerfstudio.losses import DEFAULT_EPS, mle_loss, reference_mle_loss
 from poro_nerfstudio.transmittance import tau_from_logits, weights_from_logits, weights_from_logits_packed
 
 F64 = torch.float64
@@ -308,14 +308,6 @@ def test_property_mle_half_vs_float64(counts, seed, dtype, temp):
     """Half inputs (non-uniform steps, saturated samples, empty rays, empty batches) vs the float64 loop twin."""
     batch, counts_t = random_mle_batch(counts, seed, dtype)
     check_mle(batch, counts_t, temp)
-    if counts and len(set(counts)) == 1 and counts[0] > 0:
-        shape = (len(counts), counts[0])
-        batched = mle_loss_batched(
-            batch["logits"].view(shape), batch["colour_logits"].view(*shape, 3), batch["gt_rgb"], batch["background"],
-            deltas=batch["deltas"].view(shape), delta0=0.5, temp=temp,
-        )  # fmt: skip
-        truth = reference_mle_loss(**batch, delta0=0.5, temp=temp)
-        assert ((batched.to(F64) - truth).abs() <= mle_bound(truth, counts_t, temp)).all()
 
 
 @pytest.mark.parametrize("dtype", HALF)
@@ -331,10 +323,9 @@ def test_mle_long_ray_half_vs_float64(dtype):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16, torch.float64])
 def test_mle_tiny_temperature_is_the_hard_minimum(dtype):
     """A temperature so small that ``cost / temp`` passes the compute dtype's max for *every* event (costs >= 40,
-    temp = 1e-37 in float32, 1e-306 in float64) used to give ``-inf - (-inf) = NaN`` with no error (packed) or
-    ``+inf`` (batched). Shifted by the cheapest event, it is that event's cost: the float64 twin at the same temp
-    (float64 does not overflow at 1e-37), within the float32 bound. Below the dtype's smallest normal number it is
-    a ValueError."""
+    temp = 1e-37 in float32, 1e-306 in float64) used to give ``-inf - (-inf) = NaN`` with no error. Shifted by the
+    cheapest event, it is that event's cost: the float64 twin at the same temp (float64 does not overflow at
+    1e-37), within the float32 bound. Below the dtype's smallest normal number it is a ValueError."""
     compute = torch.float64 if dtype == torch.float64 else torch.float32
     temp = 1e-306 if dtype == torch.float64 else 1e-37
     # Pixels far from every colour (u = -10 for a white pixel: 3 * 16.9^2 / 2 = 428 per event) on a black background.
@@ -348,18 +339,11 @@ def test_mle_tiny_temperature_is_the_hard_minimum(dtype):
     hard_min = reference_mle_loss(**batch, temp=1e-30)  # float64: the soft min at 1e-30 is the min to 1e-28
     assert ((loss.to(F64) - hard_min).abs() <= mle_bound(hard_min, torch.tensor([2, 2]), 0.0)).all(), (loss, hard_min)
     assert (hard_min > 40.0).all()  # every event cost / temp overflows the compute dtype
-    batched = mle_loss_batched(
-        logits.view(2, 2), batch["colour_logits"].view(2, 2, 3), batch["gt_rgb"], batch["background"], temp=temp
-    )
-    assert torch.isfinite(batched).all() and ((batched.to(F64) - hard_min).abs() <= mle_bound(hard_min, torch.tensor([2, 2]), 0.0)).all()
     leaves = [batch["logits"].clone().requires_grad_(), batch["colour_logits"].clone().requires_grad_()]
     grads = torch.autograd.grad(mle_loss(**{**batch, "logits": leaves[0], "colour_logits": leaves[1]}, temp=temp).sum(), leaves)
     assert all(torch.isfinite(g_).all() for g_ in grads)
     with pytest.raises(ValueError, match=r"temp=.* is below the smallest normal"):
         mle_loss(**batch, temp=torch.finfo(compute).tiny / 4)
-    with pytest.raises(ValueError, match=r"temp=.* is below the smallest normal"):
-        mle_loss_batched(logits.view(2, 2), batch["colour_logits"].view(2, 2, 3), batch["gt_rgb"], batch["background"],
-                         temp=torch.finfo(compute).tiny / 4)  # fmt: skip
 
 
 def test_mle_default_eps_is_the_one_the_bound_assumes():

@@ -27,6 +27,7 @@ LIGHT_MODULES = (
     "occupancy",
     "marching",
     "losses",
+    "stop_probability",
 )
 
 

@@ -25,11 +25,8 @@ from poro_nerfstudio.losses import (
     DEFAULT_EPS,
     _segment_logsumexp_with_extra,
     colour_logits_from_rgb,
-    log_softplus,
     mle_loss,
-    mle_loss_batched,
     mse_loss,
-    neg_log_rho_from_logits,
     reference_mle_loss,
 )
 from poro_nerfstudio.transmittance import tau_from_logits, weights_from_logits
@@ -79,6 +76,15 @@ def _as_float64(batch):
     return {k: (v.double() if torch.is_tensor(v) and v.is_floating_point() else v) for k, v in batch.items()}
 
 
+def _mle_equal_rays(logits, colour_logits, gt_rgb, background, deltas=None, **kw):
+    """:func:`mle_loss` on ``[num_rays, num_samples]`` samples, packed (ray ``r`` holds samples ``r * n .. r * n + n``)."""
+    num_rays, n = logits.shape
+    ray_indices = torch.arange(num_rays).repeat_interleave(n)
+    flat = None if deltas is None else deltas.reshape(-1)
+    return mle_loss(logits.reshape(-1), colour_logits.reshape(-1, 3), gt_rgb, background, ray_indices, num_rays,
+                    deltas=flat, **kw)  # fmt: skip
+
+
 def _event_costs_literal(logits, colour_logits, gt_rgb, background, deltas=None, delta0=1.0, s=1.0, eps=DEFAULT_EPS):
     """Event costs [num_rays, num_samples + 1] from the literal cumprod of 1 - rho (DESIGN.md section 2), float64,
     independent of both the fast path and the reference. Moderate logits only (log of a product)."""
@@ -116,9 +122,9 @@ def test_worked_example_two_samples():
     # temp = 0.1: the hard min L_0 = log 2, to 0.1 * log(1 + e^-21.9 + ...) = 3e-11.
     hard = mle_loss(logits, colour, gt, WHITE, ray_indices, 1, temp=0.1)
     assert abs(hard.item() - math.log(2)) < 1e-10
-    # batched and float32 give the same number.
+    # float32 gives the same number.
     torch.testing.assert_close(
-        mle_loss_batched(logits[None].float(), colour[None].float(), gt.float(), torch.ones(3)),
+        mle_loss(logits.float(), colour.float(), gt.float(), torch.ones(3), ray_indices, 1),
         torch.tensor([0.587378]),
         rtol=0,
         atol=1e-6,  # 6-digit printed value, float32 ulp at 0.59 is 6e-8
@@ -129,18 +135,6 @@ def test_worked_example_pieces():
     # logit(clamp(1.0)) = logit(0.999) = log(999) = 6.906755; logit(clamp(0)) = -6.906755; logit(0.5) = 0.
     z = colour_logits_from_rgb(torch.tensor([1.0, 0.0, 0.5], dtype=torch.float64))
     torch.testing.assert_close(z, torch.tensor([math.log(999), -math.log(999), 0.0], dtype=torch.float64))
-    # log(softplus(0)) = log(log 2) = -0.366513; far left it is the logit itself (literal form gives -inf).
-    ls = log_softplus(torch.tensor([0.0, -1e4, 1e4], dtype=torch.float64))
-    torch.testing.assert_close(ls, torch.tensor([math.log(math.log(2)), -1e4, math.log(1e4)], dtype=torch.float64))
-    assert torch.isinf(torch.log(F.softplus(torch.tensor(-1e4, dtype=torch.float64))))
-    # -log rho: a = 0 at delta0 -> log 2; a = 0, delta = delta0 / 2 -> -log(1 - 2^-0.5) = 1.227947;
-    # a = -1e4, delta = 0.5 -> 1e4 + log 2 (tau = 0.5 e^-1e4, below float64); a = 1e4 -> 0.
-    nlr = neg_log_rho_from_logits(
-        torch.tensor([0.0, 0.0, -1e4, 1e4], dtype=torch.float64),
-        torch.tensor([1.0, 0.5, 0.5, 0.5], dtype=torch.float64),
-    )
-    expected = torch.tensor([math.log(2), -math.log(1 - 2**-0.5), 1e4 + math.log(2), 0.0], dtype=torch.float64)
-    torch.testing.assert_close(nlr, expected, rtol=1e-15, atol=0)  # 1e4 + log 2 is exact to its last ulp
     # segment log-sum-exp: values [0, -1] on ray 0 plus its escape term -2 -> log(1 + e^-1 + e^-2) = 0.407606;
     # ray 1 has no samples -> its escape term alone, 3.
     lse = _segment_logsumexp_with_extra(
@@ -200,7 +194,7 @@ def test_long_saturated_rays_match_reference():
         torch.testing.assert_close(mle_loss(**b, temp=0.05), reference_mle_loss(**b, temp=0.05), **F64)
 
 
-def test_gradcheck_packed_and_batched():
+def test_gradcheck():
     batch = _random_packed([3, 0, 4], seed=4, deltas=True)
     args = [batch[k].clone().requires_grad_(True) for k in ("logits", "colour_logits", "gt_rgb", "background")]
     d = batch["deltas"].clone().requires_grad_(True)
@@ -213,34 +207,15 @@ def test_gradcheck_packed_and_batched():
     assert torch.autograd.gradcheck(packed, (*args, d))
     r = _random_packed([5, 5], seed=5, deltas=True)
 
-    def batched(a, u, deltas):
-        return mle_loss_batched(a, u, r["gt_rgb"], r["background"], deltas=deltas, temp=1.4, s=0.6)
+    def equal_rays(a, u, deltas):
+        return _mle_equal_rays(a, u, r["gt_rgb"], r["background"], deltas=deltas, temp=1.4, s=0.6)
 
     inputs = (
         r["logits"].view(2, 5).clone().requires_grad_(True),
         r["colour_logits"].view(2, 5, 3).clone().requires_grad_(True),
         r["deltas"].view(2, 5).clone().requires_grad_(True),
     )
-    assert torch.autograd.gradcheck(batched, inputs)
-    # The stable -log rho branch (log tau < -40) and the log1mexp switch (tau = log 2) are both crossed here.
-    a = torch.tensor([-45.0, -38.0, -0.3665, 0.0, 3.0, 40.0], dtype=torch.float64, requires_grad=True)
-    dd = torch.tensor([1.0, 1.0, 1.0, 0.5, 2.0, 1.0], dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(neg_log_rho_from_logits, (a, dd))
-
-
-def test_neg_log_rho_at_delta0_is_softplus_of_minus_logit():
-    # At delta == delta0 the general (log1mexp) path must agree with softplus(-a), the exact form.
-    a = torch.cat([torch.linspace(-80, 80, 4001, dtype=torch.float64), torch.tensor([-1e4, -745.0, 700.0, 1e4])])
-    general = neg_log_rho_from_logits(a, torch.full_like(a, 0.25), delta0=0.25)
-    exact = torch.logaddexp(torch.zeros_like(a), -a)  # softplus(-a) without torch.softplus's x > 20 cut-off
-    # float64: tau = softplus(a) carries half an ulp of a (<= 8e-15 near 80), and exp(-tau) turns that into a
-    # relative error of the same size: 1e-13 leaves headroom; atol covers the subnormal tail at a = 700.
-    torch.testing.assert_close(general, exact, rtol=1e-13, atol=1e-300)
-    torch.testing.assert_close(neg_log_rho_from_logits(a), exact, rtol=1e-15, atol=1e-300)  # the exact form
-    a32 = torch.linspace(-60, 60, 2001)
-    general32 = neg_log_rho_from_logits(a32, torch.ones_like(a32))
-    # float32: half an ulp of tau ~ a (6e-8 * 60) becomes a relative error 4e-6 in exp(-tau) at a = 60.
-    torch.testing.assert_close(general32, F.softplus(-a32), rtol=1e-5, atol=1e-30)
+    assert torch.autograd.gradcheck(equal_rays, inputs)
 
 
 def test_temp_one_is_the_mixture_negative_log_likelihood():
@@ -253,7 +228,7 @@ def test_temp_one_is_the_mixture_negative_log_likelihood():
         _, probs, centres, z = _event_costs_literal(a, u, r["gt_rgb"], r["background"], d, delta0=0.9, s=s)
         log_density = torch.distributions.Normal(centres, s).log_prob(z[:, None, :]).sum(-1)
         nll = -torch.logsumexp(torch.log(probs) + log_density, -1)
-        got = mle_loss_batched(a, u, r["gt_rgb"], r["background"], deltas=d, delta0=0.9, s=s)
+        got = _mle_equal_rays(a, u, r["gt_rgb"], r["background"], deltas=d, delta0=0.9, s=s)
         torch.testing.assert_close(got + 1.5 * math.log(2 * math.pi * s * s), nll, **F64)
 
 
@@ -266,7 +241,7 @@ def test_hard_min_limit():
     bound = math.log(15 + 1)
     gaps = []
     for temp in (3.0, 1.0, 0.3, 0.1, 0.03, 0.01, 1e-3, 1e-5):
-        gap = hard - mle_loss_batched(a, u, r["gt_rgb"], r["background"], temp=temp)
+        gap = hard - _mle_equal_rays(a, u, r["gt_rgb"], r["background"], temp=temp)
         # the soft min is below the hard min by at most temp log(N + 1) (float64 rounding at these costs < 1e-12)
         assert torch.all(gap >= -1e-12) and torch.all(gap <= temp * bound + 1e-12), (temp, gap)
         gaps.append(gap.max().item())
@@ -288,7 +263,7 @@ def test_hard_min_limit():
     temp=st.sampled_from([1.0, 0.25, 3.0]),
     s=st.sampled_from([1.0, 0.4, 2.5]),
 )
-def test_property_matches_reference_packed_and_batched(counts, seed, extreme, use_deltas, gt_kind, temp, s):
+def test_property_matches_reference(counts, seed, extreme, use_deltas, gt_kind, temp, s):
     batch = _random_packed(counts, seed, extreme=extreme, deltas=use_deltas, gt=gt_kind)
     kw = dict(temp=temp, s=s)
     ref = reference_mle_loss(**batch, **kw)
@@ -298,19 +273,6 @@ def test_property_matches_reference_packed_and_batched(counts, seed, extreme, us
     assert got32.dtype == torch.float32
     ref32 = reference_mle_loss(**_as_float64(b32), **kw)  # same float32 values, evaluated in float64
     torch.testing.assert_close(got32.double(), ref32, **F32)
-    # packed == batched on rays of equal length (padding would change the events)
-    n = max(counts, default=0)
-    eq = _random_packed([n] * len(counts), seed, extreme=extreme, deltas=use_deltas, gt=gt_kind)
-    shape = (len(counts), n)
-    batched = mle_loss_batched(
-        eq["logits"].view(shape),
-        eq["colour_logits"].view(*shape, 3),
-        eq["gt_rgb"],
-        eq["background"],
-        deltas=None if eq["deltas"] is None else eq["deltas"].view(shape),
-        **kw,
-    )
-    torch.testing.assert_close(batched, mle_loss(**eq, **kw), rtol=1e-12, atol=1e-12)  # same sums, other order
 
 
 @HYP
@@ -376,19 +338,6 @@ def test_property_finite_values_and_gradients(counts, seed, dtype, temp, gt_kind
     assert torch.isfinite(loss).all()
     grads = torch.autograd.grad(loss.sum(), leaves, allow_unused=True)
     assert all(g is None or torch.isfinite(g).all() for g in grads)
-    if counts and len(set(counts)) == 1:
-        shape = (len(counts), counts[0])
-        lb = mle_loss_batched(
-            batch["logits"].view(shape),
-            batch["colour_logits"].view(*shape, 3),
-            batch["gt_rgb"],
-            batch["background"],
-            deltas=batch["deltas"].view(shape),
-            temp=temp,
-        )
-        assert torch.isfinite(lb).all()
-        (ga,) = torch.autograd.grad(lb.sum(), [batch["logits"]])
-        assert torch.isfinite(ga).all()
 
 
 def test_empty_batch_and_no_rays():
@@ -406,20 +355,14 @@ def test_empty_batch_and_no_rays():
     assert empty["logits"].grad.shape == (0,)
     none = mle_loss(**{k: v.detach() for k, v in empty.items()}, gt_rgb=gt[:0], background=WHITE, num_rays=0)
     assert none.shape == (0,)
-    nb = mle_loss_batched(torch.zeros(2, 0), torch.zeros(2, 0, 3), gt, WHITE)
-    torch.testing.assert_close(nb, loss.detach())
     z = mse_loss(torch.zeros(0, 3, requires_grad=True), torch.zeros(0, 3))
     assert z.item() == 0.0 and z.requires_grad
 
 
-def test_batched_accepts_extra_batch_dims():
-    r = _random_packed([4] * 6, seed=8)
-    a, u = r["logits"].view(2, 3, 4), r["colour_logits"].view(2, 3, 4, 3)
-    got = mle_loss_batched(a, u, r["gt_rgb"].view(2, 3, 3), r["background"].view(2, 3, 3))
-    flat = mle_loss_batched(a.reshape(6, 4), u.reshape(6, 4, 3), r["gt_rgb"], r["background"])
-    torch.testing.assert_close(got.reshape(6), flat, rtol=0, atol=0)
-    one_bg = mle_loss_batched(a, u, r["gt_rgb"].view(2, 3, 3), WHITE)
-    many_bg = mle_loss_batched(a, u, r["gt_rgb"].view(2, 3, 3), WHITE.expand(2, 3, 3))
+def test_one_background_equals_it_per_ray():
+    r = _random_packed([4, 0, 3, 1, 2, 5], seed=8)
+    one_bg = mle_loss(**{**r, "background": WHITE})
+    many_bg = mle_loss(**{**r, "background": WHITE.expand(6, 3)})
     torch.testing.assert_close(one_bg, many_bg, rtol=0, atol=0)
 
 
@@ -450,8 +393,6 @@ def test_bad_hyperparameters_raise(kw, match):
     with pytest.raises(ValueError, match=match):
         mle_loss(**b, **kw)
     with pytest.raises(ValueError, match=match):
-        mle_loss_batched(b["logits"][:2][None], b["colour_logits"][:2][None], b["gt_rgb"][:1], WHITE, **kw)
-    with pytest.raises(ValueError, match=match):
         reference_mle_loss(**b, **kw)
 
 
@@ -465,7 +406,7 @@ def test_bad_shapes_raise():
         mle_loss(**{**b, "background": torch.ones(1, 3, dtype=torch.float64)})
     with pytest.raises(ValueError, match="colour_logits"):
         mle_loss(**{**b, "colour_logits": torch.ones(3, dtype=torch.float64)})
-    with pytest.raises(ValueError, match="mle_loss_batched"):
+    with pytest.raises(ValueError, match="Pack"):
         mle_loss(**{**b, "logits": b["logits"][None]})
     with pytest.raises(ValueError, match="ray_indices"):
         mle_loss(**{**b, "ray_indices": b["ray_indices"].double()})
@@ -492,7 +433,7 @@ def _toy_fit(kind, colour_logits, gt, steps=300, lr=0.1, init=-3.0):
 
     for _ in range(steps):
         opt.zero_grad()
-        loss = mse_loss(composite(a)[0], gt) if kind == "mse" else mle_loss_batched(a, colour_logits, gt, white).mean()
+        loss = mse_loss(composite(a)[0], gt) if kind == "mse" else _mle_equal_rays(a, colour_logits, gt, white).mean()
         loss.backward()
         opt.step()
     with torch.no_grad():
