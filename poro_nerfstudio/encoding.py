@@ -19,21 +19,11 @@ Where it breaks:
   which takes a slower plain-autograd path that differentiates both the table and the positions (the position
   gradient is that of trilinear interpolation: discontinuous across cell faces, zero outside the clamped cube).
 
-How the fast path is fast (measured with torch.profiler on this project's 2-core CPU, 1e5 random points,
-nerfacto's settings; ``benchmarks/bench_encoding.py`` has the end-to-end numbers):
-
-- nerfstudio's torch path spends ~40% in ``index_put_`` (the backward of 8 separate gathers, each of which also
-  zero-fills a full-table gradient: another ~9%) and ~25% in the gathers. Here one ``autograd.Function``
-  accumulates straight into one gradient table with ``index_add_``, per level (no ``[n, L, 8, F]`` temporary).
-- Corner rows and weights are built level-major and corner-major, ``[levels, 8, n]``: every elementwise op runs
-  along the points (a layout with the 8 corners or 2 features innermost made them ~3x slower). Level-major order
-  also keeps one level's rows hot in cache while they are gathered and scattered (~2x over point-major order).
-- Dense levels need no hashing: a corner's row is the cell's base row plus a per-level constant.
-- The forward gather is one ``embedding_bag`` per level group (fused gather and weighted sum; ~2.5x over a
-  complex ``index_select`` plus a weighted sum, transposes included); the CPU backward adds two float32 features as one complex64 (a 1-D ``index_add_`` is a
-  tight loop, the 2-D one dispatches an add per row: ~2.5x).
-
-What was tried and dropped is in ``docs/performance_notes.md``.
+How the fast path is fast: one ``autograd.Function`` whose backward ``index_add_``s straight into one gradient
+table, level by level; corner rows and weights laid out ``[levels, 8, n]`` (points innermost); dense levels
+unhashed; the forward gather fused into ``embedding_bag``; on CPU, two float32 features scattered as one
+complex64. Each function says why; the profiles behind these choices, and what was tried and dropped, are in
+``docs/performance_notes.md``.
 """
 
 from __future__ import annotations
@@ -47,7 +37,7 @@ from jaxtyping import Float
 from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
 
-from poro_nerfstudio.hash_layout import PRIMES, HashGridLayout, hash_grid_layout
+from poro_nerfstudio.hash_layout import PRIMES, HashGridLayout, hash_grid_layout, layout_tensors
 
 _INT32_LIMIT = 2**31  # int32 index arithmetic is exact while every intermediate stays below this
 
@@ -179,30 +169,6 @@ class _Plan:
     index_dtype: torch.dtype
 
 
-def _multipliers(layout: HashGridLayout) -> List[List[int]]:
-    """Per level and axis: the dense stride ``(N_l + 1)^d`` or the prime reduced modulo ``T``."""
-    return [
-        [p % layout.hashmap_size for p in PRIMES] if hashed else [1, res + 1, (res + 1) ** 2]
-        for res, hashed in zip(layout.resolutions, layout.hashed)
-    ]
-
-
-_CORNER_BITS = [[(corner >> (2 - d)) & 1 for d in range(3)] for corner in range(8)]  # corner c = 4 c_x + 2 c_y + c_z
-
-
-def _layout_tensors(layout: HashGridLayout, device: Optional[torch.device] = None) -> Tuple[Tensor, ...]:
-    """Per-level int64 tensors: resolutions ``[L]``, multipliers ``[L, 3]``, offsets ``[L]``, corner deltas ``[L, 8]``.
-
-    A corner delta is the row step from vertex ``v`` to corner ``v + c`` on a dense level (unused when hashed).
-    """
-    multipliers = _multipliers(layout)
-    deltas = [[sum(b * m for b, m in zip(bits, mult)) for bits in _CORNER_BITS] for mult in multipliers]
-    return tuple(
-        torch.tensor(values, dtype=torch.int64, device=device)
-        for values in (layout.resolutions, multipliers, layout.offsets, deltas)
-    )
-
-
 def _make_plan(
     layout: HashGridLayout,
     resolutions: Tensor,
@@ -296,7 +262,7 @@ def hash_encoding(
     Fast path; differentiable with respect to ``table`` only (positions must not require grad; see
     :class:`HashGridEncoding` for the optional position gradient). Output dtype: ``table.dtype``.
     """
-    return _encode(in_tensor, table, layout, _layout_tensors(layout, table.device), position_grad=False)
+    return _encode(in_tensor, table, layout, layout_tensors(layout, table.device), position_grad=False)
 
 
 def _encode(
@@ -394,7 +360,7 @@ class HashGridEncoding(nn.Module):
         table = torch.empty(self.layout.total_rows, features_per_level).uniform_(-init_scale, init_scale)
         self.table = nn.Parameter(table)
         # Layout buffers: device-resident copies of ``self.layout`` (not saved: the config rebuilds them).
-        resolutions, multipliers, offsets, deltas = _layout_tensors(self.layout)
+        resolutions, multipliers, offsets, deltas = layout_tensors(self.layout)
         self.register_buffer("resolutions", resolutions, persistent=False)
         self.register_buffer("offsets", offsets, persistent=False)
         self.register_buffer("hashed", torch.tensor(self.layout.hashed), persistent=False)

@@ -54,15 +54,16 @@ Worked example: ``HashGridEncoding()`` (16 levels, ``T = 2^19``, ``N = 16 .. 204
 rows of 2 features, against nerfstudio's ``16 * 2^19 = 8388608``.
 
 Contract: :func:`hash_grid_layout` (and :class:`HashGridLayout`) is the static description that the fast path
-(:mod:`poro_nerfstudio.encoding`) and :func:`reference_hash_encoding` share; :func:`reference_grid_index` and
-:func:`reference_hash_encoding` evaluate the formulas above literally, in Python, for tests.
+(:mod:`poro_nerfstudio.encoding`, as :func:`layout_tensors`) and :func:`reference_hash_encoding` share;
+:func:`reference_grid_index` and :func:`reference_hash_encoding` evaluate the formulas above literally, in Python,
+for tests.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import List, Tuple
+from typing import List, Optional, Tuple
 
 import torch
 from jaxtyping import Float
@@ -128,6 +129,34 @@ def hash_grid_layout(
         offsets[level] = row
         row += size if hashed[level] else (resolutions[level] + 1) ** 3
     return HashGridLayout(tuple(resolutions), tuple(offsets), tuple(hashed), size)
+
+
+def _multipliers(layout: HashGridLayout) -> List[List[int]]:
+    """Per level and axis: the dense stride ``(N_l + 1)^d`` or the prime reduced modulo ``T``."""
+    return [
+        [p % layout.hashmap_size for p in PRIMES] if hashed else [1, res + 1, (res + 1) ** 2]
+        for res, hashed in zip(layout.resolutions, layout.hashed)
+    ]
+
+
+_CORNER_BITS = [[(corner >> (2 - d)) & 1 for d in range(3)] for corner in range(8)]  # corner c = 4 c_x + 2 c_y + c_z
+
+
+def layout_tensors(layout: HashGridLayout, device: Optional[torch.device] = None) -> Tuple[Tensor, ...]:
+    """Per-level int64 tensors: resolutions ``[L]``, multipliers ``[L, 3]``, offsets ``[L]``, corner deltas ``[L, 8]``.
+
+    A multiplier is the dense stride ``(N_l + 1)^d`` or, on a hashed level, the prime reduced modulo ``T`` (the same
+    residues, smaller products). A corner delta is the row step from vertex ``v`` to corner ``v + c`` on a dense
+    level (unused when hashed). Example: a dense level of ``N = 16`` has multipliers ``[1, 17, 289]`` and corner
+    deltas ``[0, 289, 17, 306, 1, 290, 18, 307]``.
+    """
+    multipliers = _multipliers(layout)
+    deltas = [[sum(b * m for b, m in zip(bits, mult)) for bits in _CORNER_BITS] for mult in multipliers]
+    return tuple(
+        torch.tensor(values, dtype=torch.int64, device=device)
+        for values in (layout.resolutions, multipliers, layout.offsets, deltas)
+    )
+
 
 
 # ----------------------------------------------------------------------------------------------------------------
