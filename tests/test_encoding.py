@@ -14,13 +14,13 @@ from poro_nerfstudio.encoding import (
     HashGridEncoding,
     _corners,
     _index_dtype,
-    _layout_tensors,
     _make_plan,
     hash_encoding,
 )
 from poro_nerfstudio.hash_layout import (
     HashGridLayout,
     hash_grid_layout,
+    layout_tensors,
     level_resolutions,
     reference_grid_index,
     reference_hash_encoding,
@@ -157,7 +157,7 @@ def test_forward_matches_reference(dense_levels):
 def test_indices_and_weights_exact_per_point_level_corner():
     enc = mixed_encoder()
     x = structured_points(enc.layout.resolutions, n_random=20)
-    plan = _make_plan(enc.layout, *_layout_tensors(enc.layout), torch.float64)
+    plan = _make_plan(enc.layout, *layout_tensors(enc.layout), torch.float64)
     for group in plan.groups:
         idx, weights = _corners(x, *group.constants, group.hashed, plan.hashmap_size, plan.index_dtype)
         for j, level in enumerate(range(group.start, group.stop)):
@@ -418,7 +418,7 @@ def test_int64_index_path():
     )
     # and int32 and int64 arithmetic agree where both are exact
     small = mixed_encoder().layout
-    plan = _make_plan(small, *_layout_tensors(small), torch.float64)
+    plan = _make_plan(small, *layout_tensors(small), torch.float64)
     for group in plan.groups:
         i32, _ = _corners(x, *group.constants, group.hashed, plan.hashmap_size, torch.int32)
         consts = list(group.constants)
