@@ -30,6 +30,7 @@ LIGHT_MODULES = (
     "losses",
     "level_set",
     "mesh_silhouette",
+    "stop_probability",
 )
 
 
