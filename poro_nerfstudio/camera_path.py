@@ -71,15 +71,22 @@ def orbit_poses(camera_to_worlds: Float[Tensor, "n 3 4"], steps: int) -> Float[T
 
 
 def spiral_poses(
-    camera_to_world: Float[Tensor, "3 4"], focal: float, steps: int, radius: float, rots: int = 2, zrate: float = 0.5
+    camera_to_world: Float[Tensor, "3 4"], focal: float, steps: int, radius: float, rots: int = 2, zrate: float = 0.5,
+    up: Literal["camera", "nerfstudio"] = "camera",
 ) -> Float[Tensor, "steps 3 4"]:
-    """nerfstudio 1.1.5's ``get_spiral_path`` (same arguments, same poses), computed in float64 throughout.
+    """nerfstudio 1.1.5's ``get_spiral_path`` (same arguments, same path), computed in float64 throughout.
 
     The camera moves on ``radius * (cos t, -sin t, -sin(zrate t))`` in its own frame, ``rots`` turns, always looking
-    at the point ``focal`` units in front of where it started.
+    at the point ``focal`` units in front of where it started. ``up`` is the vector each pose keeps upright, in that
+    frame: ``"camera"`` (the default) the starting camera's own up, ``+y``, so every frame has the starting
+    camera's roll; ``"nerfstudio"`` nerfstudio's choice, the starting camera's *world* z axis read as a local vector
+    (its ``c2w[:3, 2]``), which keeps Blender-like cameras upright but turns forward-facing captures such as horns
+    upside down (docs/after_training.md).
     """
+    if up not in ("camera", "nerfstudio"):
+        raise ValueError(f"up must be 'camera' or 'nerfstudio', got {up!r}.")
     c2w = torch.cat([camera_to_world.double(), torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=torch.float64)])
-    up = c2w[:3, 2]
+    up = c2w[:3, 2] if up == "nerfstudio" else torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
     target = torch.tensor([0.0, 0.0, -float(focal)], dtype=torch.float64)
     poses = []
     for theta in torch.linspace(0.0, 2.0 * math.pi * rots, steps + 1, dtype=torch.float64)[:-1]:
@@ -128,6 +135,9 @@ class WriteCameraPath:
     """Frames per second (the path has seconds * frame_rate poses)."""
     radius: float = 0.1
     """Spiral only: its radius (ns-render spiral's default)."""
+    spiral_up: Literal["camera", "nerfstudio"] = "camera"
+    """Spiral only: keep the first eval camera's own up (camera), or ns-render spiral's up vector (nerfstudio), which
+    turns forward-facing captures upside down."""
 
     def main(self) -> None:
         if not self.seconds > 0 or self.frame_rate < 1:
@@ -142,7 +152,7 @@ class WriteCameraPath:
         else:  # ns-render spiral's start: the first eval camera, and its focal length as the look-at distance
             cameras = pipeline.datamanager.eval_dataset.cameras
             focal = float(torch.minimum(cameras.fx[0], cameras.fy[0]))
-            poses = spiral_poses(cameras.camera_to_worlds[0], focal, steps, self.radius)
+            poses = spiral_poses(cameras.camera_to_worlds[0], focal, steps, self.radius, up=self.spiral_up)
         width, height, fy = int(cameras.width[0]), int(cameras.height[0]), float(cameras.fy[0])
         self.output_path.parent.mkdir(parents=True, exist_ok=True)
         self.output_path.write_text(json.dumps(camera_path_dict(poses, fy, width, height, self.seconds), indent=1))

@@ -24,9 +24,25 @@ def test_spiral_matches_nerfstudios_get_spiral_path():
     c2w = _ring_of_cameras()[3]
     camera = Cameras(fx=80.0, fy=90.0, cx=50.0, cy=50.0, camera_to_worlds=c2w[None])
     theirs = get_spiral_path(camera, steps=30, radius=0.1).camera_to_worlds
-    ours = spiral_poses(c2w, focal=80.0, steps=30, radius=0.1)
+    ours = spiral_poses(c2w, focal=80.0, steps=30, radius=0.1, up="nerfstudio")
     # float32 (theirs) against float64 rounded to float32 (ours): a few float32 ulps of coordinates ~4.
     torch.testing.assert_close(ours, theirs, rtol=0, atol=2e-6)
+
+
+def test_spiral_keeps_a_forward_facing_camera_upright():
+    """An LLFF-like camera (looking along world +y with world z up, so its own z axis is horizontal): with
+    ``up="camera"`` every pose's up vector stays within a few degrees of the start camera's; nerfstudio's choice
+    tilts it by ~90 degrees or more (the upside-down horns spiral), which the second assert checks so that the test
+    fails if the two choices were swapped."""
+    c2w = look_at(torch.tensor([[0.0, -3.0, 0.0]]), torch.zeros(3), torch.tensor([0.0, 0.0, 1.0]))[0]
+    start_up = c2w[:, 1]
+    ours = spiral_poses(c2w, focal=80.0, steps=24, radius=0.1)
+    cos = (ours[:, :, 1] @ start_up).clamp(-1, 1)
+    assert torch.rad2deg(torch.arccos(cos)).max() < 5.0
+    theirs = spiral_poses(c2w, focal=80.0, steps=24, radius=0.1, up="nerfstudio")
+    assert torch.rad2deg(torch.arccos((theirs[:, :, 1] @ start_up).clamp(-1, 1))).max() > 45.0
+    # the path itself (positions, look-at point) is the same either way
+    torch.testing.assert_close(ours[:, :, 3], theirs[:, :, 3])
 
 
 def test_spiral_accepts_a_float64_focal_length_where_nerfstudios_fails():
