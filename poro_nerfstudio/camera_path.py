@@ -86,13 +86,13 @@ def spiral_poses(
     if up not in ("camera", "nerfstudio"):
         raise ValueError(f"up must be 'camera' or 'nerfstudio', got {up!r}.")
     c2w = torch.cat([camera_to_world.double(), torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=torch.float64)])
-    up = c2w[:3, 2] if up == "nerfstudio" else torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+    up_vector = c2w[:3, 2] if up == "nerfstudio" else torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
     target = torch.tensor([0.0, 0.0, -float(focal)], dtype=torch.float64)
     poses = []
     for theta in torch.linspace(0.0, 2.0 * math.pi * rots, steps + 1, dtype=torch.float64)[:-1]:
         centre = torch.stack([torch.cos(theta), -torch.sin(theta), -torch.sin(theta * zrate)]) * radius
         z = _normalize(centre - target)  # nerfstudio's viewmatrix(lookat=centre - target, up, pos=centre)
-        x = _normalize(torch.linalg.cross(_normalize(up), z))
+        x = _normalize(torch.linalg.cross(_normalize(up_vector), z))
         y = _normalize(torch.linalg.cross(z, x))
         local = torch.eye(4, dtype=torch.float64)
         local[:3] = torch.stack([x, y, z, centre], dim=1)
