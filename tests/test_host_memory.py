@@ -4,9 +4,10 @@ Each case is a fresh interpreter (the setting is process-wide and cannot be undo
 frees a 64 MiB tensor 48 times and counts the minor page faults (``getrusage``) of each round: without the
 setting glibc ``mmap``s and ``munmap``s every such block, so every round faults in all 16,384 of its 4 KiB pages;
 with it, once the heap has grown to its working size, the rounds reuse it and fault almost nothing. How many rounds
-the heap takes to settle depends on what the process allocated before, so the test does not fix it: it asserts that
-with the setting the rounds settle (a round faults in fewer than an eighth of a block) and stay settled to the end,
-and that without it no round ever does. No timing is measured.
+the heap takes to settle depends on what the process allocated before (1 to 8 rounds here; a round can also reuse a
+block once and then fault again while the heap is still growing), so the test does not fix it: it asserts that with
+the setting the last 16 rounds are all settled (each faults in fewer than an eighth of a block), and that without it
+no round ever is. No timing is measured.
 """
 
 from __future__ import annotations
@@ -51,9 +52,7 @@ def test_retained_memory_is_reused_without_page_faults():
     assert on["applied"] is True and on["again"] is True  # idempotent: the second call reports the same
     assert min(off["faults"]) >= PAGES  # every 64 MiB block faulted in afresh (huge pages would need madvise)
     settled = [n < PAGES / 8 for n in on["faults"]]  # reused: a small fraction of one block's pages
-    assert True in settled, on["faults"]
-    first = settled.index(True)
-    assert all(settled[first:]) and len(settled) - first >= 8, on["faults"]  # and it stays reused
+    assert all(settled[-16:]), on["faults"]  # the heap has settled by round 32 and stays reused to the end
 
 
 def test_without_glibc_nothing_changes(monkeypatch: pytest.MonkeyPatch):
