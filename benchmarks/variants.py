@@ -165,6 +165,8 @@ STUDIES: Dict[str, Study] = {
             ("4096 rays per batch", (("pipeline.datamanager.train_num_rays_per_batch", 4096),)),
             ("grid update every 2 steps", ((M + "occ_update_every", 2),)),
             ("max_res 256", ((M + "max_res", 256),)),
+            ("cone angle 1/64", ((M + "cone_angle", 1 / 64),)),  # rendering the horns checkpoint so: 1.7x faster
+            ("cone angle 1/32", ((M + "cone_angle", 1 / 32),)),
         ),
         scenes=("dtu_scan65",),
         points="300",
@@ -173,7 +175,8 @@ STUDIES: Dict[str, Study] = {
         eval_views=8,  # every test image of both real captures (dtu_scan65 has 7)
         question="On the real captures, which one setting, changed from the defaults, raises test PSNR at a fixed "
         "training time: more steps (a grid update every 8 steps instead of 4), a coarser finest hash resolution "
-        "(less capacity to paint single views), nerfacto's distortion loss (fewer floaters), or a larger hash table?",
+        "(less capacity to paint single views), nerfacto's distortion loss (fewer floaters), a larger hash table, or a "
+        "wider cone angle (steps that grow faster with distance: fewer samples per ray)?",
     ),
     "field": Study(
         variants=FIELD_VARIANTS,
