@@ -65,9 +65,9 @@ class PoroNerfactoModel(Model):
         metadata = self.kwargs.get("metadata") or {}
         self.bounded = bool(metadata.get(SCENE_BOUNDED_KEY, False)) if cfg.bounded is None else cfg.bounded
         aabb = self.scene_box.aabb.float()
+        surround = float(metadata.get(SCENE_SPREAD_KEY, 0.0)) >= SURROUND_SPREAD  # else forward-facing
         if not self.bounded and cfg.focus_region and SCENE_REGION_KEY in metadata:
             view = torch.as_tensor(metadata[SCENE_REGION_KEY]).float().reshape(2, 3)
-            surround = float(metadata.get(SCENE_SPREAD_KEY, 0.0)) >= SURROUND_SPREAD
             margin = cfg.focus_margin if cfg.focus_margin is not None else (2.0 if surround else 1.0)
             centre, half = view.mean(dim=0), (view[1] - view[0]) / 2 * margin
             aabb = torch.stack([centre - half, centre + half])
@@ -79,7 +79,7 @@ class PoroNerfactoModel(Model):
             self.near_plane = max(DEFAULT_NEAR_PLANE, data_near)
         diagonal = float((aabb[1] - aabb[0]).norm())
         self.delta0 = cfg.delta0 if cfg.delta0 is not None else diagonal / 512
-        self.cone_angle = self._per_scene(cfg.cone_angle, 0.0, 1.0 / 256)
+        self.cone_angle = self._per_scene(cfg.cone_angle, 0.0, 1.0 / 256 if surround else 1.0 / 32)
         background = None if cfg.background_color == "auto" else cfg.background_color
         self.background_color = self._per_scene(background, "white", "random")
         self.min_weight = self._per_scene(cfg.min_weight, 0.0, 1e-3)

@@ -39,7 +39,8 @@ class PoroNerfactoModelConfig(ModelConfig):
     ``focus_margin``                  (unused)             2 around, 1 facing    dtu_scan65 and horns at 300 s
     ``near_plane``                    0.05                 distance to the cube  dtu_scan65: no wall before the cameras
     ``grid_levels``                   1                    4 (box x 8)           nerfacc's cascade for unbounded scenes
-    ``cone_angle``                    0                    1/256                 instant-ngp
+    ``cone_angle``                    0                    1/256 around, 1/32    horns +0.5 dB, dtu_scan65 -5.3 dB at 1/32
+                                                           facing
     ``background_color``              white                random                horns, 300 s: +1.4 dB over white
     ``min_weight``                    0                    1e-3                  nerfacc's ``alpha_thre``'s role
     ``max_samples_per_ray``           0 (no budget)        48                    horns: 10 s per step without it
@@ -87,7 +88,12 @@ class PoroNerfactoModelConfig(ModelConfig):
     21.1 to 16.2 dB: test views, which keep their poses, pay for the drift. Turn it on for poses you do not trust."""
     cone_angle: Optional[float] = None
     """Step growth with distance, ``delta = max(delta0, cone_angle * t)``. None: 0 for bounded scenes (uniform
-    steps), 1/256 for unbounded ones (as instant-ngp). The compositing is step-aware, so results stay consistent."""
+    steps); for unbounded ones 1/256 (instant-ngp's) when the cameras go around the subject, 1/32 when they face it
+    (``scene.axis_spread`` below ``SURROUND_SPREAD``, as for ``focus_margin``). A forward-facing capture resolves
+    depth in disparity, ~1/t (why NeRF marches LLFF scenes in NDC space), so steps that grow with t lose nothing
+    its cameras can see: on horns at 300 s, 1/32 gave +0.5 dB with 64% more steps and half the render time; on
+    dtu_scan65, a surround capture, it cost 5.3 dB (``benchmarks/results/real_cone_*.md``). The compositing is
+    step-aware, so results stay consistent."""
     # -- hash grid and MLPs
     num_levels: int = 16
     """Hash-grid levels."""

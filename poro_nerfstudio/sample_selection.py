@@ -18,13 +18,19 @@ carve (no training ray reaches them, so their rho never falls). Of those samples
 
 (``tau`` from the porosity logits, :func:`poro_nerfstudio.transmittance.tau_from_logits`). :func:`select_samples`
 computes this mask without evaluating the logits of samples after a ray's termination: round ``r`` evaluates the
-next ``first_round * 2^r`` samples of each ray still alive (``sum tau < -log eps_stop`` so far, samples left), so a
+next ``first_round * 2^r`` samples of each ray still alive (``sum tau < -log eps`` so far, samples left), so a
 ray that terminates after ``m`` samples costs fewer than ``2 m + first_round`` evaluations instead of all of its
-samples. A sample after termination has ``T_i < eps_stop`` whatever its logit, so the mask equals the one computed
+samples. The termination level is ``eps = max(eps_stop, w_min)``: a sample with ``T_i < w_min`` has
+``w_i = T_i (1 - e^{-tau_i}) < w_min`` and is dropped by the weight rule whatever its logit, so with ``w_min >
+eps_stop`` the rays may stop where ``T`` falls below ``w_min`` (on horns' test views, 30% fewer evaluations at
+``w_min = 1e-3``). A sample after termination is dropped whatever its logit, so the mask equals the one computed
 from every logit (:func:`reference_select_samples`), up to float rounding of the partial sums.
 
-Where it breaks: with ``early_stop_eps = 0`` no ray terminates and every sample is evaluated (in rounds, at a little
-more cost than one pass). ``w_min > 0`` drops samples that matter little to their pixel (at most
+Example: ``eps_stop = 1e-4, w_min = 1e-3``: a ray stops once its transmittance is below 1e-3 (``sum tau > 6.9``),
+not 1e-4 (9.2); the samples between would all have had weights below 1e-3.
+
+Where it breaks: with ``early_stop_eps = min_weight = 0`` no ray terminates and every sample is evaluated (in
+rounds, at a little more cost than one pass). ``w_min > 0`` drops samples that matter little to their pixel (at most
 ``w_min`` times the number dropped, per ray): that bias is the price of the speed, as nerfacc's ``alpha_thre``.
 """
 
@@ -38,6 +44,10 @@ from jaxtyping import Bool, Float, Int
 from torch import Tensor
 
 from poro_nerfstudio.transmittance import tau_from_logits, weights_from_logits_packed
+
+FIRST_ROUND = 8
+"""Samples per ray in the first round of :func:`select_samples`, doubling each round. Rays keep 10-20 samples, so one
+that keeps 12 evaluates 24 (rounds of 8 and 16) instead of 32. Chosen on horns' renders (``docs/real_captures.md``)."""
 
 LogitsFn = Callable[[Float[Tensor, "n 3"]], Float[Tensor, "n"]]
 FieldFn = Callable[[Float[Tensor, "n 3"]], tuple[Float[Tensor, "n"], Float[Tensor, "n f"]]]
@@ -135,7 +145,7 @@ def select_samples(
     delta0: float,
     early_stop_eps: float = 1e-4,
     min_weight: float = 0.0,
-    first_round: int = 32,
+    first_round: int = FIRST_ROUND,
 ) -> Optional[Bool[Tensor, "total_samples"]]:
     """The samples to keep (see the module docstring), or None to keep all (no criterion, or no samples).
 
@@ -168,7 +178,7 @@ def select_and_evaluate(
     delta0: float,
     early_stop_eps: float = 1e-4,
     min_weight: float = 0.0,
-    first_round: int = 32,
+    first_round: int = FIRST_ROUND,
 ) -> tuple[Bool[Tensor, "total_samples"], Float[Tensor, "kept"], Float[Tensor, "kept features"]]:
     """:func:`select_samples` for rendering: also returns the kept samples' logits and features from the same pass.
 
@@ -203,7 +213,8 @@ def _select_in_rounds(fn, positions, ray_indices, num_rays, deltas, delta0, earl
     total = positions.shape[0]
     counts = torch.bincount(ray_indices, minlength=num_rays)
     rank = torch.arange(total, device=positions.device) - (torch.cumsum(counts, 0) - counts).index_select(0, ray_indices)
-    stop_tau = -math.log(early_stop_eps) if early_stop_eps > 0 else math.inf
+    eps = max(early_stop_eps, min_weight)  # below T = min_weight, w < min_weight too (module docstring)
+    stop_tau = -math.log(eps) if eps > 0 else math.inf
     logits = torch.empty(total, dtype=positions.dtype, device=positions.device)
     features: Optional[Tensor] = None
     evaluated = torch.zeros(total, dtype=torch.bool, device=positions.device)

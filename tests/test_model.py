@@ -158,15 +158,18 @@ def test_uniform_sampling_does_not_touch_the_grid():
     assert all(torch.equal(before[k], after[k]) for k in before)
 
 
-@pytest.mark.parametrize("bounded", [True, False])
-def test_per_scene_defaults(bounded):
-    """What the config docstring's table promises, resolved from the data's bounded flag."""
+@pytest.mark.parametrize("bounded, spread", [(True, 0.31), (False, 0.31), (False, 0.017)])
+def test_per_scene_defaults(bounded, spread):
+    """What the config docstring's table promises, resolved from the data's bounded flag and axis spread (0.31:
+    dtu_scan65's, cameras around the subject; 0.017: horns', facing it)."""
     scene_box = SceneBox(aabb=torch.tensor([[-1.0] * 3, [1.0] * 3]))
-    model = PoroNerfactoModelConfig().setup(scene_box=scene_box, num_train_data=4, metadata={SCENE_BOUNDED_KEY: bounded})
+    metadata = {SCENE_BOUNDED_KEY: bounded, SCENE_SPREAD_KEY: spread}
+    model = PoroNerfactoModelConfig().setup(scene_box=scene_box, num_train_data=4, metadata=metadata)
+    cone = 1 / 256 if spread >= SURROUND_SPREAD else 1 / 32
     expected = (
         dict(background_color="white", min_weight=0.0, distortion_loss_mult=0.0, cone_angle=0.0, levels=1)
         if bounded
-        else dict(background_color="random", min_weight=1e-3, distortion_loss_mult=0.002, cone_angle=1 / 256, levels=4)
+        else dict(background_color="random", min_weight=1e-3, distortion_loss_mult=0.002, cone_angle=cone, levels=4)
     )
     assert model.max_samples_per_ray == (0 if bounded else 48)
     assert model.eval_normals == bounded  # export outputs: off where whole-image renders are the slow part

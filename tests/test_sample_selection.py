@@ -52,8 +52,21 @@ def test_same_mask_as_one_full_pass(seed, scale, early_stop_eps, min_weight):
     # Partial sums in another order may flip a sample sitting exactly on a threshold; allow a handful in 10^4.
     assert (fast != ref).sum().item() <= max(1, ref.numel() // 10_000)
     assert evaluated <= positions.shape[0]
-    if early_stop_eps > 0 and scale >= 3.0:
+    if (early_stop_eps > 0 or min_weight > 0) and scale >= 3.0:  # min_weight alone also ends a ray (below w_min)
         assert evaluated < 0.8 * positions.shape[0], "rays that terminate must not evaluate all their samples"
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_min_weight_ends_rays_where_transmittance_falls_below_it(seed):
+    """With w_min > eps_stop a ray stops at T < w_min (every later sample has w < w_min): fewer evaluations than with
+    w_min = 0 and the same eps_stop, and still the full pass's mask (the test above)."""
+    positions, ray_indices, num_rays, deltas = packed_rays(seed)
+    counted = []
+    for min_weight in (0.0, 1e-3):
+        fn, calls = field(3.0, seed)
+        select_samples(fn, positions, ray_indices, num_rays, deltas, 0.01, 1e-4, min_weight, first_round=4)
+        counted.append(calls["points"])
+    assert counted[1] < counted[0], counted
 
 
 def test_worked_example_opaque_ray_stops_in_first_round():
