@@ -25,9 +25,10 @@ import torch
 from jaxtyping import Float, Int
 from torch import Tensor
 
+from poro_nerfstudio.coarse_table import COARSE_FACTOR
 from poro_nerfstudio.geometry import ray_aabb_intersect
 from poro_nerfstudio.lattice import Lattice
-from poro_nerfstudio.occupancy import COARSE_FACTOR, OccupancyGrid, reference_occupied_point
+from poro_nerfstudio.occupancy import OccupancyGrid, reference_occupied_point
 
 FLAT_BLOCK_STEPS = 32
 """Steps per block without a grid (blocks then only lay the steps out as [blocks, steps]): a ray wastes under one

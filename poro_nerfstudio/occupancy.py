@@ -3,8 +3,8 @@
 poro-nerfacto has no proposal networks. It finds surfaces with a cascaded binary grid over the scene, as nerfacc's
 ``OccGridEstimator`` does on CUDA, here in pure torch. :class:`OccupancyGrid` holds, per cell, a running max of
 ``rho`` at ``delta0`` (``occupancy``) and the binary mask derived from it (``binaries``), updated on nerfacc's
-schedule (:meth:`OccupancyGrid.update_every_n_steps`). ``rho`` is bounded in [0, 1], so the test is plain: a cell is
-empty when its running max is below a threshold.
+schedule (:meth:`OccupancyGrid.update_every_n_steps`; the update itself is :mod:`poro_nerfstudio.occupancy_update`).
+``rho`` is bounded in [0, 1], so the test is plain: a cell is empty when its running max is below a threshold.
 
 Contract with the marcher (:mod:`poro_nerfstudio.marching`): :meth:`OccupancyGrid.occupied_xyz` says whether points
 fall in occupied cells, and :meth:`OccupancyGrid.segments_may_be_occupied_xyz` is a conservative test over whole
@@ -12,35 +12,23 @@ segments of a ray (False only where no point of the segment is occupied), backed
 (built by :mod:`poro_nerfstudio.coarse_table`).
 Both take points as three per-axis tensors. :func:`reference_occupied` is the slow per-point twin of the lookup.
 
-Everything here is device-agnostic torch (CPU or CUDA tensors) and runs without gradients. Under torch.distributed
-(multi-GPU training) rank 0 updates the grid and broadcasts it, so every rank marches the same one
-(:meth:`OccupancyGrid.update`).
+Everything here is device-agnostic torch (CPU or CUDA tensors) and runs without gradients.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Callable, List, Optional, Tuple
+from typing import List, Optional, Tuple
 
 import torch
-import torch.distributed as dist
-from jaxtyping import Bool, Float, Int
+from jaxtyping import Bool, Float
 from torch import Tensor, nn
 
-from poro_nerfstudio.coarse_table import COARSE_FACTOR, build_coarse_table, padded_coarse_index
+from poro_nerfstudio.coarse_table import build_coarse_table, padded_coarse_index
 from poro_nerfstudio.geometry import cells_seen_by_cameras, enlarge_aabb
+from poro_nerfstudio.occupancy_update import RhoFn, update_grid
 
-__all__ = ["COARSE_FACTOR", "OccupancyGrid", "distributed_rank", "reference_occupied", "reference_occupied_point"]
-
-def _is_positive_int(value) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool) and value >= 1
-
-
-def distributed_rank() -> Optional[int]:
-    """This process's rank when ``torch.distributed`` is initialised with more than one process, else None."""
-    if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() < 2:
-        return None
-    return dist.get_rank()
+__all__ = ["OccupancyGrid", "reference_occupied", "reference_occupied_point"]
 
 
 class OccupancyGrid(nn.Module):
@@ -82,7 +70,7 @@ class OccupancyGrid(nn.Module):
 
     def __init__(self, aabb: Float[Tensor, "6"], resolution: int = 128, levels: int = 1) -> None:
         super().__init__()
-        if not _is_positive_int(resolution):
+        if isinstance(resolution, bool) or not isinstance(resolution, int) or resolution < 1:
             raise ValueError(f"resolution must be a positive int (cells per side), got {resolution!r}; e.g. 128.")
         if isinstance(levels, bool) or not isinstance(levels, int) or not 1 <= levels <= 16:
             raise ValueError(
@@ -107,7 +95,7 @@ class OccupancyGrid(nn.Module):
     def extra_repr(self) -> str:
         return f"resolution={self.resolution}, levels={self.levels}"
 
-    # -- lookup -------------------------------------------------------------------------------------------------------
+    # -- lookup --------------------------------------------------------------------------------------------------------
     # Points travel as three per-axis tensors of any one shape (structure of arrays): on the CPU an op on a
     # contiguous [n] tensor is ~3x faster than on a column of [n, 3], and the marcher's [blocks, steps] layout
     # broadcasts per-ray values without gathering them. Every function below is monotone in each coordinate for a
@@ -207,7 +195,7 @@ class OccupancyGrid(nn.Module):
         """The fraction of cells some training camera sees (1 until :meth:`mark_invisible_cells` runs)."""
         return self.visible.float().mean().item()
 
-    # -- coarse table for the marcher ---------------------------------------------------------------------------------
+    # -- coarse table for the marcher ----------------------------------------------------------------------------------
     def coarse_table(self) -> Bool[Tensor, "levels rc1 rc1 rc1"]:
         """A conservative coarse copy of ``binaries``: ``table[l, i, j, k]`` is False only when every point of level
         ``l``'s box within coarse cells ``[i-1, i] x [j-1, j] x [k-1, k]`` is empty (index shifted by one for a ring of
@@ -259,162 +247,19 @@ class OccupancyGrid(nn.Module):
             flat += level * side**3
         return wide | table.reshape(-1).index_select(0, flat.reshape(-1)).reshape(flat.shape)
 
-    # -- update -------------------------------------------------------------------------------------------------------
-    @torch.no_grad()
-    def update_every_n_steps(
-        self,
-        step: int,
-        rho_fn: Callable[[Float[Tensor, "n 3"]], Float[Tensor, "n"]],
-        occ_thre: float = 0.01,
-        ema_decay: float = 0.95,
-        warmup_steps: int = 256,
-        n: int = 16,
-        chunk_size: int = 2**18,
-    ) -> None:
-        """Every ``n`` steps, re-evaluate ``rho`` in some cells and re-derive the binary mask (nerfacc's schedule).
-
-        Before ``warmup_steps`` every cell of every level is evaluated; afterwards, per level, ``R^3 // 4`` cells drawn
-        uniformly (with replacement) plus the occupied cells (all of them, or ``R^3 // 4`` drawn from them when there
-        are more), deduplicated. Each evaluated cell ``c`` gets one point drawn uniformly inside it and
-
-        .. math::
-
-            \\text{occupancy}_c \\leftarrow \\max(\\text{ema\\_decay} \\cdot \\text{occupancy}_c,\\ \\rho(p_c))
-
-        (cells not evaluated keep their value: nerfacc decays only what it re-evaluates). Then
-        ``binaries = occupancy > min(occ_thre, mean(occupancy))``, the mean over all cells of all levels.
-
-        Cost per update, in ``rho_fn`` evaluations: ``levels * R^3`` in warm-up (2,097,152 for one 128^3 level),
-        then at most ``levels * R^3 / 2`` and in practice ``levels * (0.885 * R^3 / 4 + occupied)`` after
-        deduplication (the 1/4 uniform draws hit ``1 - e^{-1/4} = 22%`` distinct cells): ~0.47 M + occupied for
-        128^3. Deduplicating is where this is cheaper than nerfacc, which evaluates repeated draws again. Evaluated
-        in chunks of ``chunk_size`` points, so peak memory is one chunk of ``rho_fn``.
-
-        Example: a cell with occupancy 0.8 whose new sample gives rho 0.1 becomes ``max(0.95 * 0.8, 0.1) = 0.76``;
-        with ``rho`` 0 everywhere from then on, a cell evaluated at every update falls below ``occ_thre = 0.01``
-        after ``ceil(log(0.01 / 0.8) / log(0.95)) = 86`` updates.
-
-        Args:
-            step: the trainer's step; nothing happens unless ``step % n == 0``.
-            rho_fn: world positions [m, 3] (float32, on the grid's device) -> rho at ``delta0``, [m] or [m, 1],
-                in [0, 1] (the model passes ``sigmoid(logits)``). Called under ``torch.no_grad``.
-            occ_thre: threshold in rho units (clamped to the mean occupancy, as nerfacc).
-            ema_decay: decay of the running max per evaluation, in [0, 1].
-            warmup_steps: steps before which every cell is evaluated.
-            n: update period in steps.
-            chunk_size: positions per ``rho_fn`` call.
-        """
-        if not _is_positive_int(n):
+    # -- update (poro_nerfstudio.occupancy_update) ---------------------------------------------------------------------
+    def update_every_n_steps(self, step: int, rho_fn: RhoFn, n: int = 16, **kwargs) -> None:
+        """Every ``n`` steps (``step % n == 0``; nerfacc's schedule), one :meth:`update`; ``kwargs`` as there."""
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
             raise ValueError(f"n (the update period in steps) must be a positive int, got {n!r}; nerfacc uses 16.")
-        if step % n != 0:
-            return
-        self.update(step, rho_fn, occ_thre=occ_thre, ema_decay=ema_decay, warmup_steps=warmup_steps,
-                    chunk_size=chunk_size)
+        if step % n == 0:
+            update_grid(self, step, rho_fn, **kwargs)
 
-    @torch.no_grad()
-    def update(
-        self,
-        step: int,
-        rho_fn: Callable[[Float[Tensor, "n 3"]], Float[Tensor, "n"]],
-        occ_thre: float = 0.01,
-        ema_decay: float = 0.95,
-        warmup_steps: int = 256,
-        chunk_size: int = 2**18,
-    ) -> None:
-        """One update now (nerfacc's ``_update``), whatever the step; see :meth:`update_every_n_steps`.
-
-        Under ``torch.distributed`` (initialised, world size > 1: nerfstudio's ``--machine.num-devices N``) every rank
-        must march the same grid, but each rank draws its own cells and jitter (nerfstudio seeds rank ``r`` with
-        ``seed + r``), so each would carve a different one. Rank 0 updates and broadcasts ``occupancy`` and
-        ``binaries``; the other ranks skip the evaluation and receive them (:func:`distributed_rank`). Why a
-        broadcast and not the other two ways: a max all-reduce of ``occupancy`` undoes the decay (a cell that one
-        rank re-evaluated and decayed keeps another rank's undecayed value, so with different draws no cell ever
-        empties), and a shared seed gives one grid only where every rank computes bitwise the same ``rho``, which
-        different devices or thread counts need not. The broadcast is exact, costs 5 bytes per cell per update
-        (10 MB for one 128^3 level, every ``n`` steps) and saves the other ranks the evaluations. torch's DDP also
-        broadcasts rank 0's buffers before each forward of the wrapped model (``forward_sync_buffers``), but not
-        before the unwrapped model's passes, nor with that option off; the grid must not depend on it. The grid's
-        device must be one the process group's backend reduces on (CPU for gloo, CUDA for NCCL).
-        """
-        if not 0.0 <= ema_decay <= 1.0:
-            raise ValueError(f"ema_decay must be in [0, 1], got {ema_decay}; nerfacc uses 0.95.")
-        if not occ_thre >= 0.0:
-            raise ValueError(f"occ_thre must be >= 0 (a rho value), got {occ_thre}; nerfacc uses 0.01.")
-        if not _is_positive_int(chunk_size):
-            raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}.")
-        rank = distributed_rank()
-        if rank is None or rank == 0:
-            self._update_here(step, rho_fn, occ_thre, ema_decay, warmup_steps, chunk_size)
-        if rank is not None:
-            self._broadcast_from_rank_0()
-
-    def _broadcast_from_rank_0(self) -> None:
-        """Replace this rank's ``occupancy`` and ``binaries`` by rank 0's (a collective: every rank calls it)."""
-        dist.broadcast(self.occupancy, src=0)
-        binaries = self.binaries.to(torch.uint8)  # bool is not a dtype every backend broadcasts
-        dist.broadcast(binaries, src=0)
-        self.binaries = binaries.bool()
-
-    def _update_here(self, step: int, rho_fn: Callable, occ_thre: float, ema_decay: float, warmup_steps: int,
-                     chunk_size: int) -> None:
-        """The update of :meth:`update` on this process's grid, with this process's random stream."""
-        cells = self.cells_per_level
-        device = self.occupancy.device
-        occupancy = self.occupancy.reshape(self.levels, cells)
-        all_visible = bool(self.visible.all())
-        for lvl in range(self.levels):
-            visible = None if all_visible else torch.nonzero(self.visible[lvl].reshape(-1))[:, 0]
-            if step < warmup_steps:
-                indices: Optional[Tensor] = visible
-                count = cells if visible is None else visible.shape[0]
-            else:
-                indices = self._sample_uniform_and_occupied_cells(lvl, cells // 4, visible)
-                count = indices.shape[0]
-            for start in range(0, count, chunk_size):
-                stop = min(start + chunk_size, count)
-                if indices is None:
-                    idx = torch.arange(start, stop, device=device)
-                else:
-                    idx = indices[start:stop]
-                rho = self._evaluate_cells(lvl, idx, rho_fn)
-                occupancy[lvl, idx] = torch.maximum(occupancy[lvl, idx] * ema_decay, rho)
-        mean = self.occupancy.mean() if all_visible else self.occupancy[self.visible].mean()
-        threshold = torch.clamp(mean, max=occ_thre)
-        self.binaries = (self.occupancy > threshold) & self.visible
-
-    def _sample_uniform_and_occupied_cells(self, lvl: int, n: int, visible: Optional[Tensor] = None) -> Int[Tensor, "m"]:
-        """``n`` uniform cell draws (among ``visible`` cell indices when given) plus the occupied cells (``n`` draws
-        from them when there are more), unique."""
-        device = self.occupancy.device
-        if visible is None:
-            uniform = torch.randint(self.cells_per_level, (n,), device=device)
-        elif visible.shape[0] == 0:
-            uniform = visible
-        else:
-            uniform = visible[torch.randint(visible.shape[0], (min(n, visible.shape[0]),), device=device)]
-        occupied = torch.nonzero(self.binaries[lvl].reshape(-1))[:, 0]
-        if occupied.shape[0] > n:
-            occupied = occupied[torch.randint(occupied.shape[0], (n,), device=device)]
-        return torch.unique(torch.cat([uniform, occupied]))
-
-    def _evaluate_cells(
-        self, lvl: int, idx: Int[Tensor, "m"], rho_fn: Callable[[Tensor], Tensor]
-    ) -> Float[Tensor, "m"]:
-        res = self.resolution
-        ijk = torch.stack([idx // (res * res), (idx // res) % res, idx % res], dim=-1)
-        unit = (ijk.to(torch.float32) + torch.rand(ijk.shape, device=idx.device)) / res
-        aabb = self.aabbs[lvl]
-        positions = aabb[:3] + unit * (aabb[3:] - aabb[:3])
-        rho = rho_fn(positions)
-        if not isinstance(rho, Tensor) or rho.numel() != idx.shape[0]:
-            raise ValueError(
-                f"rho_fn must return one rho per position ([{idx.shape[0]}] or [{idx.shape[0]}, 1]), got "
-                f"{tuple(rho.shape) if isinstance(rho, Tensor) else type(rho).__name__}."
-            )
-        rho = rho.reshape(-1).to(self.occupancy.dtype)
-        if not torch.isfinite(rho).all():
-            raise ValueError("rho_fn returned non-finite values; rho must be in [0, 1] (e.g. sigmoid(logits)).")
-        return rho
+    def update(self, step: int, rho_fn: RhoFn, **kwargs) -> None:
+        """One update now, whatever the step: :func:`poro_nerfstudio.occupancy_update.update_grid` (``occ_thre``,
+        ``ema_decay``, ``warmup_steps``, ``chunk_size``; the running max, the cell draws, the distributed
+        broadcast)."""
+        update_grid(self, step, rho_fn, **kwargs)
 
 
 def reference_occupied(grid: OccupancyGrid, positions: Float[Tensor, "n 3"]) -> Bool[Tensor, "n"]:

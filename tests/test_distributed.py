@@ -3,8 +3,9 @@
 Two CPU processes over the gloo backend, started with ``torch.multiprocessing`` (nerfstudio's own launcher asserts
 that CUDA is available), each seeded as nerfstudio seeds rank ``r`` (``--machine.seed + r``), so their random draws
 differ as they would on a cluster. Each rank writes its final state to a file; the test compares the files.
-Each test also runs once with the grid's synchronisation turned off (:func:`poro_nerfstudio.occupancy.distributed_rank`
-patched to None): the grids must then differ, which shows the comparison can fail.
+Each test also runs once with the grid's synchronisation turned off
+(:func:`poro_nerfstudio.occupancy_update.distributed_rank` patched to None): the grids must then differ, which shows
+the comparison can fail.
 """
 
 from __future__ import annotations
@@ -23,9 +24,9 @@ def _init(rank: int, init_file: Path, sync: bool) -> None:
     dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=WORLD)
     torch.set_num_threads(1)  # two processes on a shared machine
     if not sync:
-        import poro_nerfstudio.occupancy as occupancy
+        import poro_nerfstudio.occupancy_update as occupancy_update
 
-        occupancy.distributed_rank = lambda: None
+        occupancy_update.distributed_rank = lambda: None
 
 
 def ball_rho(positions: torch.Tensor) -> torch.Tensor:
