@@ -16,8 +16,7 @@ One training step, for a batch of rays:
 
 from __future__ import annotations
 
-from pathlib import Path
-from typing import Dict, List, Optional, Tuple
+from typing import Dict, List, Tuple
 
 import torch
 from jaxtyping import Float
@@ -31,7 +30,7 @@ from nerfstudio.field_components.spatial_distortions import SceneContraction
 from nerfstudio.models.base_model import Model
 from nerfstudio.utils import colormaps
 
-from poro_nerfstudio import compositing, host_memory, losses, normals, regularizers
+from poro_nerfstudio import compositing, diagnostics, host_memory, losses, regularizers
 from poro_nerfstudio.scene import SCENE_BOUNDED_KEY, SCENE_NEAR_KEY, SCENE_REGION_KEY, SCENE_SPREAD_KEY, SURROUND_SPREAD
 from poro_nerfstudio.field import PoroField, initial_logit
 from poro_nerfstudio.geometry import ray_aabb_intersect
@@ -43,13 +42,6 @@ from poro_nerfstudio.sample_selection import select_and_evaluate, select_samples
 from poro_nerfstudio.transmittance import weights_from_logits_packed
 
 DEFAULT_NEAR_PLANE = 0.05  # world units: the floor of the near plane, nerfacto's value
-USEFUL_WEIGHT = 1e-4  # a sample "counts" when its weight is above this: the same as nerfacc's early-stop transmittance
-
-
-def lpips_weights_available() -> bool:
-    """Whether torchvision's AlexNet weights, which torchmetrics' LPIPS needs, are already on this machine."""
-    checkpoints = Path(torch.hub.get_dir()) / "checkpoints"
-    return any(checkpoints.glob("alexnet-owt-*.pth"))
 
 
 class PoroNerfactoModel(Model):
@@ -64,13 +56,7 @@ class PoroNerfactoModel(Model):
             host_memory.retain_freed_memory()
         metadata = self.kwargs.get("metadata") or {}
         self.bounded = bool(metadata.get(SCENE_BOUNDED_KEY, False)) if cfg.bounded is None else cfg.bounded
-        aabb = self.scene_box.aabb.float()
-        if not self.bounded and cfg.focus_region and SCENE_REGION_KEY in metadata:
-            view = torch.as_tensor(metadata[SCENE_REGION_KEY]).float().reshape(2, 3)
-            surround = float(metadata.get(SCENE_SPREAD_KEY, 0.0)) >= SURROUND_SPREAD
-            margin = cfg.focus_margin if cfg.focus_margin is not None else (2.0 if surround else 1.0)
-            centre, half = view.mean(dim=0), (view[1] - view[0]) / 2 * margin
-            aabb = torch.stack([centre - half, centre + half])
+        aabb = self._field_region(metadata)
         self._setup_region = aabb.clone()
         self.register_load_state_dict_post_hook(PoroNerfactoModel._check_loaded_region)
         self.near_plane = cfg.near_plane
@@ -119,7 +105,22 @@ class PoroNerfactoModel(Model):
         # The marcher's outer bound: the scene box, or the grid's outermost cascade (2^(levels-1) times the box).
         centre, half = (aabb[0] + aabb[1]) / 2, (aabb[1] - aabb[0]) / 2 * 2 ** (levels - 1)
         self.register_buffer("march_aabb", torch.cat([centre - half, centre + half]), persistent=False)
+        self._setup_metrics()
 
+    def _field_region(self, metadata: dict) -> Tensor:
+        """The field's box [2, 3]: the scene box, or for an unbounded scene with ``focus_region`` the cube the
+        cameras look at (the data's ``SCENE_REGION_KEY``), scaled by ``focus_margin``."""
+        cfg = self.config
+        aabb = self.scene_box.aabb.float()
+        if not self.bounded and cfg.focus_region and SCENE_REGION_KEY in metadata:
+            view = torch.as_tensor(metadata[SCENE_REGION_KEY]).float().reshape(2, 3)
+            surround = float(metadata.get(SCENE_SPREAD_KEY, 0.0)) >= SURROUND_SPREAD
+            margin = cfg.focus_margin if cfg.focus_margin is not None else (2.0 if surround else 1.0)
+            centre, half = view.mean(dim=0), (view[1] - view[0]) / 2 * margin
+            aabb = torch.stack([centre - half, centre + half])
+        return aabb
+
+    def _setup_metrics(self) -> None:
         from torchmetrics.functional import structural_similarity_index_measure
         from torchmetrics.image import PeakSignalNoiseRatio
 
@@ -128,7 +129,7 @@ class PoroNerfactoModel(Model):
         # LPIPS only where its weights are already here: never download, never crash, never checkpoint it
         # (it lives in a plain dict, outside the module tree, so it is not in the state dict).
         self._lpips: dict = {}
-        if lpips_weights_available():
+        if diagnostics.lpips_weights_available():
             from torchmetrics.image.lpip import LearnedPerceptualImagePatchSimilarity
 
             self._lpips["net"] = LearnedPerceptualImagePatchSimilarity(normalize=True)
@@ -214,10 +215,10 @@ class PoroNerfactoModel(Model):
         )
         outputs = self._composite(samples, logits, colour_logits)
         weights, accumulation = outputs["samples"]["weights"], outputs["accumulation"]
-        outputs.update(self._sample_counts(marched, samples, weights, accumulation))
+        outputs.update(diagnostics.sample_counts(marched, samples, weights, accumulation))
         if not self.training and self.eval_normals:
-            outputs.update(self._export_outputs(rays_o, rays_d, weights, accumulation.detach(), samples.t_mids,
-                                                samples.ray_indices))
+            t_far, step = self._far_ends(rays_o, rays_d), self.config.normals_step * self.delta0
+            outputs.update(diagnostics.export_outputs(self.field, samples, weights, accumulation.detach(), t_far, step))
         return outputs
 
     @torch.no_grad()
@@ -285,50 +286,12 @@ class PoroNerfactoModel(Model):
         }
 
     @torch.no_grad()
-    def _sample_counts(
-        self, marched: PackedSamples, kept: PackedSamples, weights: Tensor, accumulation: Tensor
-    ) -> Dict[str, Tensor]:
-        """Diagnostics per ray: samples marched, evaluated (kept), useful (weight above ``USEFUL_WEIGHT``), and the
-        entropy of the termination distribution ``p = w / acc`` (sharper surfaces: lower)."""
-        num_rays = kept.num_rays
-        counted = lambda idx: torch.bincount(idx, minlength=num_rays).to(weights.dtype)[:, None]  # noqa: E731
-        w = weights.detach()
-        per_ray = lambda v: compositing.accumulate_along_rays(v, None, ray_indices=kept.ray_indices, num_rays=num_rays)  # noqa: E731
-        acc = accumulation.detach()
-        wlogw = per_ray(torch.special.xlogy(w, w))
-        entropy = torch.where(acc > 0, torch.log(acc.clamp(min=1e-30)) - wlogw / acc.clamp(min=1e-30), 0.0)
-        return {
-            "marched_samples_per_ray": counted(marched.marched_ray_indices),
-            "samples_per_ray": counted(kept.ray_indices),
-            "useful_samples_per_ray": counted(kept.ray_indices[w > USEFUL_WEIGHT]),
-            "weight_entropy": entropy,
-        }
-
-    def _export_outputs(
-        self, rays_o: Tensor, rays_d: Tensor, weights: Tensor, accumulation: Tensor, t_mids: Tensor,
-        ray_indices: Tensor,
-    ) -> Dict[str, Tensor]:
-        """The outputs only exports and displays read (never in training): "normals", the logit's outward gradient
-        at each ray's expected termination point (:mod:`poro_nerfstudio.normals`; central differences of
-        ``normals_step`` delta0), and "depth_with_background", each escaping ray ending at the far end of the
-        marcher's box (:func:`poro_nerfstudio.compositing.expected_depth_with_background`)."""
-        num_rays = rays_o.shape[0]
-        with torch.no_grad():
-            _, t_exit, hit = ray_aabb_intersect(rays_o, rays_d, self.march_aabb)
-            far = self.config.far_plane
-            t_far = torch.where(hit, t_exit.clamp(min=self.near_plane, max=far), far)
-            packed = dict(ray_indices=ray_indices, num_rays=num_rays)
-            depth_bg = compositing.expected_depth_with_background(weights, t_mids, t_far[:, None], **packed)
-            depth = compositing.expected_depth(weights, t_mids, near=0.0, **packed)  # unclipped at the far end
-        step = self.config.normals_step * self.delta0
-        if step > 0:
-            gradients = lambda x: normals.central_difference_gradients(self.field.logits, x, step)  # noqa: E731
-        else:
-            gradients = self.field.logit_gradients
-        return {
-            "normals": normals.surface_normals(gradients, rays_o, rays_d, depth, accumulation),
-            "depth_with_background": depth_bg,
-        }
+    def _far_ends(self, rays_o: Tensor, rays_d: Tensor) -> Tensor:
+        """Where each ray leaves the marcher's box, within ``[near_plane, far_plane]`` (``far_plane`` for a ray that
+        misses it): the depth of an escaping ray in ``depth_with_background``."""
+        _, t_exit, hit = ray_aabb_intersect(rays_o, rays_d, self.march_aabb)
+        far = self.config.far_plane
+        return torch.where(hit, t_exit.clamp(min=self.near_plane, max=far), far)
 
     def get_rgba_image(self, outputs: Dict[str, Tensor], output_name: str = "rgb") -> Tensor:
         """Straight colour and alpha = accumulation (:func:`poro_nerfstudio.compositing.rgba_from_composite`); the
@@ -341,14 +304,8 @@ class PoroNerfactoModel(Model):
 
     def get_metrics_dict(self, outputs, batch) -> Dict[str, Tensor]:
         gt_rgb = compositing.blend_background(batch["image"].to(self.device), outputs["samples"]["background"])
-        metrics = {
-            "psnr": self.psnr(outputs["rgb"].detach(), gt_rgb),
-            "samples_per_ray_marched": outputs["marched_samples_per_ray"].mean(),
-            "samples_per_ray": outputs["samples_per_ray"].mean(),
-            "useful_sample_fraction": outputs["useful_samples_per_ray"].sum()
-            / outputs["marched_samples_per_ray"].sum().clamp(min=1),
-            "occupancy_fraction": torch.tensor(self.occupancy_grid.occupancy_fraction()),
-        }
+        metrics = {"psnr": self.psnr(outputs["rgb"].detach(), gt_rgb), **diagnostics.sample_metrics(outputs)}
+        metrics["occupancy_fraction"] = torch.tensor(self.occupancy_grid.occupancy_fraction())
         self.camera_optimizer.get_metrics_dict(metrics)
         return metrics
 
@@ -362,17 +319,9 @@ class PoroNerfactoModel(Model):
             loss_dict = {"rgb_loss": losses.mse_loss(pred_rgb, gt_rgb)}
         else:
             per_ray = losses.mle_loss(
-                samples["logits"],
-                samples["colour_logits"],
-                gt_rgb,
-                samples["background"],
-                samples["ray_indices"],
-                samples["num_rays"],
-                deltas=samples["deltas"],
-                delta0=self.delta0,
-                temp=self.config.mle_temp,
-                s=self.config.mle_s,
-                eps=self.config.mle_eps,
+                samples["logits"], samples["colour_logits"], gt_rgb, samples["background"], samples["ray_indices"],
+                samples["num_rays"], deltas=samples["deltas"], delta0=self.delta0,
+                temp=self.config.mle_temp, s=self.config.mle_s, eps=self.config.mle_eps,
             )
             loss_dict = {"mle_loss": per_ray.mean()}
         if self.training and self.distortion_loss_mult > 0:
@@ -391,27 +340,13 @@ class PoroNerfactoModel(Model):
     ) -> Tuple[Dict[str, float], Dict[str, Tensor]]:
         background = self.background(1, self.device)[0]
         gt_rgb = compositing.blend_background(batch["image"].to(self.device), background)
-        predicted_rgb = outputs["rgb"]
-        acc = colormaps.apply_colormap(outputs["accumulation"])
-        depth = colormaps.apply_depth_colormap(outputs["depth"], accumulation=outputs["accumulation"])
-        gt = torch.moveaxis(gt_rgb, -1, 0)[None, ...]
-        pred = torch.moveaxis(predicted_rgb, -1, 0)[None, ...]
-        metrics = {
-            "psnr": float(self.psnr(gt, pred).item()),
-            "ssim": float(self.ssim(gt, pred)),
-            "samples_per_ray_marched": float(outputs["marched_samples_per_ray"].mean()),
-            "samples_per_ray": float(outputs["samples_per_ray"].mean()),
-            "useful_sample_fraction": float(
-                outputs["useful_samples_per_ray"].sum() / outputs["marched_samples_per_ray"].sum().clamp(min=1)
-            ),
-            "occupancy_fraction": self.occupancy_grid.occupancy_fraction(),
-        }
-        if "net" in self._lpips:
-            lpips = self._lpips["net"].to(self.device)
-            metrics["lpips"] = float(lpips(gt.clamp(0, 1), pred.clamp(0, 1)))
+        lpips = self._lpips["net"].to(self.device) if "net" in self._lpips else None
+        metrics = diagnostics.image_metrics(
+            gt_rgb, outputs, self.psnr, self.ssim, lpips, self.occupancy_grid.occupancy_fraction()
+        )
         images = {
-            "img": torch.cat([gt_rgb, predicted_rgb], dim=1),
-            "accumulation": acc,
-            "depth": depth,
+            "img": torch.cat([gt_rgb, outputs["rgb"]], dim=1),
+            "accumulation": colormaps.apply_colormap(outputs["accumulation"]),
+            "depth": colormaps.apply_depth_colormap(outputs["depth"], accumulation=outputs["accumulation"]),
         }
         return metrics, images
