@@ -194,7 +194,7 @@ def _check_model_settings(state: Dict[str, Any], settings: Dict[str, str], spec:
 # -- checkpoints and one iteration ------------------------------------------------------------------------------------
 def _save_checkpoint(trainer: Any, run_dir: Path, steps_done: int) -> str:
     """nerfstudio's checkpoint layout, numpy-free (``weights_only``-loadable), written atomically."""
-    from poro_nerfstudio.trainer import to_torch_native
+    from poro_nerfstudio.checkpoints import to_torch_native
 
     pipeline = trainer.pipeline.module if hasattr(trainer.pipeline, "module") else trainer.pipeline
     state = {

@@ -1,18 +1,13 @@
-"""nerfstudio's Trainer, made safe for CPU runs: atomic checkpoints, numpy-free state, and a non-finite guard.
+"""nerfstudio's Trainer, made safe for CPU runs: a CPU fallback, safe checkpoints, interrupts that save, a NaN guard.
 
 - **CPU fallback.** ``--machine.device-type cuda`` (nerfstudio's default) on a machine without CUDA trains on the CPU,
   and says so, instead of failing; mixed precision is turned off there (CPU autocast would run in bfloat16).
-- **Atomic checkpoints.** A checkpoint is written to a temporary file beside the checkpoint folder, fsynced, renamed
-  onto ``step-XXXXXXXXX.ckpt`` and its folder fsynced: a crash mid-write leaves the previous checkpoints intact and no
-  partial file where nerfstudio's ``--load-dir`` looks; with ``--save-only-latest-checkpoint`` the older ones are
-  deleted only once the new one is durable.
-- **No numpy in checkpoints.** nerfstudio's ``ExponentialDecayScheduler`` stores numpy floats in its state dict;
-  ``torch.load`` in torch >= 2.6 defaults to ``weights_only=True`` and refuses them, which breaks ``ns-eval``,
-  ``ns-render`` and resuming. Every numpy scalar or array is converted to Python or torch before saving.
+- **Checkpoints** are atomic, durable and numpy-free (``weights_only``-loadable), and hold the random streams
+  (:mod:`poro_nerfstudio.checkpoints` writes and reads them).
 - **A resumed run ends where the uninterrupted one would.** ``--max-num-iterations`` (or the automatic length) is the
   run's total: resuming from step ``s`` trains the iterations left, not that many again (nerfstudio's loop).
 - **Resume restores the random streams.** Checkpoints also hold the torch, CUDA, Python and numpy random states
-  (:func:`rng_state`), restored after nerfstudio's own loading, so a resumed run draws the same rays, jitter and grid
+  (:func:`poro_nerfstudio.checkpoints.rng_state`), restored after nerfstudio's own loading, so a resumed run draws the same rays, jitter and grid
   cells as an uninterrupted one; what the checkpoint lacks (model entries, optimiser groups, schedulers) is named
   instead of silently left at its initial value.
 - **Interrupts save.** SIGINT (Ctrl-C) or SIGTERM (what a scheduler sends before it kills a job) during training
@@ -31,97 +26,23 @@
 from __future__ import annotations
 
 import math
-import os
-import random
 import signal
 import threading
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any, Optional, Type
+from typing import Optional, Type
 
-import numpy as np
 import torch
 
 from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackLocation
 from nerfstudio.engine.trainer import Trainer, TrainerConfig
 from nerfstudio.utils.rich_utils import CONSOLE
 
+from poro_nerfstudio.checkpoints import checkpoint_to_load, report_missing, rng_state, set_rng_state, write_checkpoint
 from poro_nerfstudio.data_checks import check_background_matches_images
 
 
 class NonFiniteError(RuntimeError):
     """Training produced a NaN or an Inf."""
-
-
-def to_torch_native(obj: Any) -> Any:
-    """Recursively replace numpy scalars and arrays by Python numbers and tensors (``weights_only``-loadable)."""
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return torch.from_numpy(obj.copy())
-    if isinstance(obj, dict):
-        return {k: to_torch_native(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        converted = [to_torch_native(v) for v in obj]
-        return type(obj)(converted) if not hasattr(obj, "_fields") else type(obj)(*converted)
-    return obj
-
-
-def rng_state() -> dict:
-    """The random streams that decide the next training step, as plain tensors, ints and lists (``weights_only``-
-    loadable): torch's CPU generator (nerfstudio's pixel sampler, the marcher's jitter, random backgrounds, the
-    occupancy grid's cell draws), every CUDA device's when CUDA is in use, and Python's and numpy's global ones
-    (which nerfstudio seeds from ``--machine.seed`` and some of its samplers and dataloaders draw from)."""
-    version, internal, gauss = random.getstate()
-    kind, keys, pos, has_gauss, cached = np.random.get_state()
-    return {
-        "torch": torch.get_rng_state(),
-        "cuda": list(torch.cuda.get_rng_state_all()) if torch.cuda.is_initialized() else [],
-        "python": [version, list(internal), gauss],
-        "numpy": [kind, torch.from_numpy(keys.astype(np.int64)), int(pos), int(has_gauss), float(cached)],
-    }
-
-
-def set_rng_state(state: dict) -> None:
-    """Restore what :func:`rng_state` returned (the CUDA streams only where CUDA is available)."""
-    torch.set_rng_state(state["torch"])
-    if state["cuda"] and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-    version, internal, gauss = state["python"]
-    random.setstate((version, tuple(internal), gauss))
-    kind, keys, pos, has_gauss, cached = state["numpy"]
-    np.random.set_state((kind, keys.numpy().astype(np.uint32), pos, has_gauss, cached))
-
-
-def fsync_directory(directory: Path) -> None:
-    """Flush a directory's entries (a rename or an unlink in it) to disk; a no-op where directories cannot be opened
-    (Windows)."""
-    try:
-        fd = os.open(directory, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def save_atomically(state: dict, path: Path) -> None:
-    """``torch.save`` to ``path`` so that a crash, or a power cut, leaves either the old file or the complete new one.
-
-    The bytes go to a temporary file, which is fsynced, renamed onto ``path``, and then both directories are fsynced
-    (the new entry in ``path``'s, the removed temporary name in its parent's): when this returns the new file is
-    durable, and only then may the caller delete older checkpoints.
-    """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent.parent / f".{path.name}.partial"  # outside the folder that --load-dir lists
-    with open(tmp, "wb") as f:
-        torch.save(state, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    fsync_directory(path.parent)
-    fsync_directory(tmp.parent)
 
 
 def first_nonfinite(loss_dict: dict, named_parameters) -> Optional[str]:
@@ -306,49 +227,21 @@ class PoroTrainer(Trainer):
             "scalers": self.grad_scaler.state_dict(),
             "rng": rng_state(),
         }
-        ckpt_path = self.checkpoint_dir / f"step-{step:09d}.ckpt"
-        save_atomically(to_torch_native(state), ckpt_path)  # durable when it returns: only then drop the older ones
-        if self.config.save_only_latest_checkpoint:
-            for f in self.checkpoint_dir.glob("*.ckpt"):
-                if f != ckpt_path:
-                    f.unlink()
-            fsync_directory(self.checkpoint_dir)
-
-    def _checkpoint_to_load(self) -> Optional[Path]:
-        """The file nerfstudio's ``_load_checkpoint`` reads (its rule: ``--load-step`` or the latest in ``--load-dir``,
-        else ``--load-checkpoint``), or None."""
-        cfg = self.config
-        if cfg.load_dir is not None:
-            step = cfg.load_step
-            if step is None:
-                step = sorted(int(x[x.find("-") + 1 : x.find(".")]) for x in os.listdir(cfg.load_dir))[-1]
-            return Path(cfg.load_dir) / f"step-{step:09d}.ckpt"
-        return None if cfg.load_checkpoint is None else Path(cfg.load_checkpoint)
+        write_checkpoint(state, self.checkpoint_dir, step, self.config.save_only_latest_checkpoint)
 
     def _load_checkpoint(self) -> None:
         """nerfstudio's resume (model, optimisers, schedulers, grad scaler, step), then the random streams, and a
-        warning for anything the checkpoint lacks: nerfstudio's ``Pipeline.load_state_dict`` falls back to
-        ``strict=False`` without a word, and ``load_optimizers`` skips groups that are not in the file."""
+        warning for anything the checkpoint lacks (:func:`poro_nerfstudio.checkpoints.report_missing`)."""
         super()._load_checkpoint()
-        path = self._checkpoint_to_load()
+        cfg = self.config
+        path = checkpoint_to_load(cfg.load_dir, cfg.load_step, cfg.load_checkpoint)
         if path is None:
             return
         self._train_to_the_same_last_step()
         state = torch.load(path, map_location="cpu", weights_only=True)
         pipeline = self.pipeline.module if hasattr(self.pipeline, "module") else self.pipeline
-        saved = {k[len("module.") :] if k.startswith("module.") else k for k in state["pipeline"]}
-        lacking = {
-            "model entries": sorted(set(pipeline.state_dict()) - saved),
-            "optimiser groups": sorted(set(self.optimizers.optimizers) - set(state["optimizers"])),
-            "schedulers": sorted(set(self.optimizers.schedulers) - set(state.get("schedulers", {})))
-            if self.config.load_scheduler else [],
-        }  # fmt: skip
-        for what, names in lacking.items():
-            if names:
-                CONSOLE.print(
-                    f"[red]{path} has no {what} {', '.join(names[:6])}{' ...' if len(names) > 6 else ''} "
-                    f"({len(names)}): they start from their initial values, not from the checkpoint."
-                )
+        schedulers = self.optimizers.schedulers if cfg.load_scheduler else None
+        report_missing(path, state, pipeline.state_dict(), self.optimizers.optimizers, schedulers)
         if self.world_size > 1:
             pass  # each rank keeps its own stream (nerfstudio seeds --machine.seed + rank); the file holds rank 0's
         elif "rng" in state:

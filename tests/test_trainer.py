@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 import torch
 
-from poro_nerfstudio.trainer import NonFiniteError, check_finite, save_atomically, to_torch_native
+from poro_nerfstudio.checkpoints import save_atomically, to_torch_native
+from poro_nerfstudio.trainer import NonFiniteError, check_finite
 
 
 def test_numpy_state_becomes_weights_only_loadable(tmp_path: Path):
