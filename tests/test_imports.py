@@ -26,11 +26,13 @@ LIGHT_MODULES = (
     "field",
     "geometry",
     "occupancy",
+    "occupancy_update",
     "marching",
     "losses",
     "level_set",
     "mesh_silhouette",
     "stop_probability",
+    "diagnostics",
 )
 
 
