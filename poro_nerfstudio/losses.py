@@ -286,20 +286,11 @@ def mle_loss(
     return m - temp * shifted
 
 
-def reference_mle_loss(
-    logits: Float[Tensor, "total_samples"],
-    colour_logits: Float[Tensor, "total_samples 3"],
-    gt_rgb: Float[Tensor, "num_rays 3"],
-    background: Union[Float[Tensor, "num_rays 3"], Float[Tensor, "3"]],
-    ray_indices: Int[Tensor, "total_samples"],
-    num_rays: int,
-    deltas: Optional[Float[Tensor, "total_samples"]] = None,
-    delta0: float = 1.0,
-    temp: float = DEFAULT_TEMP,
-    s: float = DEFAULT_S,
-    eps: float = DEFAULT_EPS,
-) -> Float[Tensor, "num_rays"]:
+def reference_mle_loss(logits, colour_logits, gt_rgb, background, ray_indices, num_rays, deltas=None, delta0=1.0,
+                       temp=DEFAULT_TEMP, s=DEFAULT_S, eps=DEFAULT_EPS) -> Float[Tensor, "num_rays"]:
     """Slow float64 twin of :func:`mle_loss`: enumerate every event of every ray in a Python loop (test oracle).
+
+    Arguments, their shapes and defaults: those of :func:`mle_loss`.
 
     For each ray and each of its samples, in order: ``tau_i = (delta_i / delta0) softplus(a_i)``,
     ``rho_i = 1 - exp(-tau_i)`` (as ``-expm1(-tau_i)``), ``log w_i = log rho_i + sum_{j<i} log(1 - rho_j)``

@@ -306,18 +306,12 @@ def _emit_blocks(rays: _Rays, grid: Optional[OccupancyGrid], ray: Tensor, k_star
     out[2].append(ray.index_select(0, torch.div(kept, block, rounding_mode="floor")))
 
 
-def reference_march_rays(
-    rays_o: Float[Tensor, "num_rays 3"],
-    rays_d: Float[Tensor, "num_rays 3"],
-    t_min: Float[Tensor, "num_rays"],
-    t_max: Float[Tensor, "num_rays"],
-    delta0: float,
-    grid: Optional[OccupancyGrid] = None,
-    jitter: Union[bool, Float[Tensor, "num_rays"]] = False,
-    cone_angle: float = 0.0,
-    max_samples_per_chunk: int = 2**21,
-) -> Tuple[Float[Tensor, "total_samples"], Float[Tensor, "total_samples"], Int[Tensor, "total_samples"]]:
+def reference_march_rays(rays_o, rays_d, t_min, t_max, delta0, grid=None, jitter=False, cone_angle=0.0,
+                         max_samples_per_chunk=2**21) -> Tuple[Tensor, Tensor, Tensor]:
     """Slow twin of :func:`march_rays`: a per-ray Python loop that steps ``t`` as nerfacc does, in float64.
+
+    Arguments, their shapes and defaults, and the outputs: those of :func:`march_rays` (without its speed knobs
+    ``block_steps`` and ``coarse``).
 
     ``t_{k+1} = t_k + max(delta0, c t_k)``, written as ``t_0 + (k+1) delta0`` while the step is ``delta0`` (the same
     closed form as the fast path, so uniform lattices match bit for bit) and as ``t_k + c t_k`` after (nerfacc's

@@ -160,15 +160,8 @@ def select_samples(
 
 @torch.no_grad()
 def select_and_evaluate(
-    field_fn: FieldFn,
-    positions: Float[Tensor, "total_samples 3"],
-    ray_indices: Int[Tensor, "total_samples"],
-    num_rays: int,
-    deltas: Float[Tensor, "total_samples"],
-    delta0: float,
-    early_stop_eps: float = 1e-4,
-    min_weight: float = 0.0,
-    first_round: int = 32,
+    field_fn: FieldFn, positions, ray_indices, num_rays, deltas, delta0, early_stop_eps=1e-4, min_weight=0.0,
+    first_round=32,
 ) -> tuple[Bool[Tensor, "total_samples"], Float[Tensor, "kept"], Float[Tensor, "kept features"]]:
     """:func:`select_samples` for rendering: also returns the kept samples' logits and features from the same pass.
 
@@ -179,7 +172,7 @@ def select_and_evaluate(
 
     Args:
         field_fn: positions [m, 3] -> (logits [m], features [m, F]) (the field's ``logits_and_features``).
-        the rest: as for :func:`select_samples`.
+        the rest: as for :func:`select_samples` (their shapes and defaults too).
 
     Returns:
         ``(keep, logits, features)``: the mask over all samples (every sample kept when there is no criterion) and the
@@ -239,16 +232,10 @@ def _select_in_rounds(fn, positions, ray_indices, num_rays, deltas, delta0, earl
 
 @torch.no_grad()
 def reference_select_samples(
-    logits_fn: LogitsFn,
-    positions: Float[Tensor, "total_samples 3"],
-    ray_indices: Int[Tensor, "total_samples"],
-    num_rays: int,
-    deltas: Float[Tensor, "total_samples"],
-    delta0: float,
-    early_stop_eps: float = 1e-4,
-    min_weight: float = 0.0,
+    logits_fn: LogitsFn, positions, ray_indices, num_rays, deltas, delta0, early_stop_eps=1e-4, min_weight=0.0
 ) -> Optional[Bool[Tensor, "total_samples"]]:
-    """Twin of :func:`select_samples` that evaluates every sample's logit in one pass."""
+    """Twin of :func:`select_samples` (its arguments, less ``first_round``) that evaluates every sample's logit in one
+    pass."""
     if positions.shape[0] == 0 or (early_stop_eps <= 0 and min_weight <= 0):
         return None
     logits = logits_fn(positions).reshape(-1)

@@ -310,13 +310,10 @@ def reference_weights_from_logits(
 
 
 def reference_weights_from_logits_packed(
-    logits: Float[Tensor, "total_samples"],
-    ray_indices: Int[Tensor, "total_samples"],
-    num_rays: int,
-    deltas: Optional[Float[Tensor, "total_samples"]] = None,
-    delta0: float = 1.0,
-) -> Tuple[Float[Tensor, "total_samples"], Float[Tensor, "total_samples"]]:
-    """Slow twin of :func:`weights_from_logits_packed`: :func:`reference_weights_from_logits` ray by ray."""
+    logits, ray_indices, num_rays, deltas=None, delta0=1.0
+) -> Tuple[Tensor, Tensor]:
+    """Slow twin of :func:`weights_from_logits_packed` (its arguments, shapes and outputs):
+    :func:`reference_weights_from_logits` ray by ray."""
     weights, transmittance = torch.zeros_like(logits), torch.zeros_like(logits)
     for ray in range(num_rays):
         mask = ray_indices == ray
