@@ -56,8 +56,8 @@ class PoroNerfactoModel(Model):
             host_memory.retain_freed_memory()
         metadata = self.kwargs.get("metadata") or {}
         self.bounded = bool(metadata.get(SCENE_BOUNDED_KEY, False)) if cfg.bounded is None else cfg.bounded
-        aabb = self._field_region(metadata)
         surround = float(metadata.get(SCENE_SPREAD_KEY, 0.0)) >= SURROUND_SPREAD  # else forward-facing
+        aabb = self._field_region(metadata, surround)
         self._setup_region = aabb.clone()
         self.register_load_state_dict_post_hook(PoroNerfactoModel._check_loaded_region)
         self.near_plane = cfg.near_plane
@@ -108,14 +108,14 @@ class PoroNerfactoModel(Model):
         self.register_buffer("march_aabb", torch.cat([centre - half, centre + half]), persistent=False)
         self._setup_metrics()
 
-    def _field_region(self, metadata: dict) -> Tensor:
+    def _field_region(self, metadata: dict, surround: bool) -> Tensor:
         """The field's box [2, 3]: the scene box, or for an unbounded scene with ``focus_region`` the cube the
-        cameras look at (the data's ``SCENE_REGION_KEY``), scaled by ``focus_margin``."""
+        cameras look at (the data's ``SCENE_REGION_KEY``), scaled by ``focus_margin`` (its default: 2 when the
+        cameras go around the subject, ``surround``, else 1)."""
         cfg = self.config
         aabb = self.scene_box.aabb.float()
         if not self.bounded and cfg.focus_region and SCENE_REGION_KEY in metadata:
             view = torch.as_tensor(metadata[SCENE_REGION_KEY]).float().reshape(2, 3)
-            surround = float(metadata.get(SCENE_SPREAD_KEY, 0.0)) >= SURROUND_SPREAD
             margin = cfg.focus_margin if cfg.focus_margin is not None else (2.0 if surround else 1.0)
             centre, half = view.mean(dim=0), (view[1] - view[0]) / 2 * margin
             aabb = torch.stack([centre - half, centre + half])

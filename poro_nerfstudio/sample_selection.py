@@ -22,8 +22,8 @@ next ``first_round * 2^r`` samples of each ray still alive (``sum tau < -log eps
 ray that terminates after ``m`` samples costs fewer than ``2 m + first_round`` evaluations instead of all of its
 samples. The termination level is ``eps = max(eps_stop, w_min)``: a sample with ``T_i < w_min`` has
 ``w_i = T_i (1 - e^{-tau_i}) < w_min`` and is dropped by the weight rule whatever its logit, so with ``w_min >
-eps_stop`` the rays may stop where ``T`` falls below ``w_min`` (on horns' test views, 30% fewer evaluations at
-``w_min = 1e-3``). A sample after termination is dropped whatever its logit, so the mask equals the one computed
+eps_stop`` the rays may stop where ``T`` falls below ``w_min`` (two horns test views at ``w_min = 1e-3``: 9.1 ->
+8.2 s per render, ``docs/real_captures.md``). A sample after termination is dropped whatever its logit, so the mask equals the one computed
 from every logit (:func:`reference_select_samples`), up to float rounding of the partial sums.
 
 Example: ``eps_stop = 1e-4, w_min = 1e-3``: a ray stops once its transmittance is below 1e-3 (``sum tau > 6.9``),
