@@ -167,6 +167,9 @@ STUDIES: Dict[str, Study] = {
             ("max_res 256", ((M + "max_res", 256),)),
             ("cone angle 1/64", ((M + "cone_angle", 1 / 64),)),  # rendering the horns checkpoint so: 1.7x faster
             ("cone angle 1/32", ((M + "cone_angle", 1 / 32),)),
+            ("no shell (shell cone angle 0)", ((M + "shell_cone_angle", 0.0),)),  # dtu_scan65: 1/256 to the grid's end
+            ("shell cone angle 1/16", ((M + "shell_cone_angle", 1 / 16),)),
+            ("budget 96 samples per ray", ((M + "max_samples_per_ray", 96),)),
         ),
         scenes=("dtu_scan65",),
         points="300",

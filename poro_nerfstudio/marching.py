@@ -43,7 +43,8 @@ def _is_positive_int(value) -> bool:
     return isinstance(value, int) and not isinstance(value, bool) and value >= 1
 
 
-def _validate_march_inputs(rays_o, rays_d, t_min, t_max, delta0, grid, jitter, cone_angle, max_samples_per_chunk):
+def _validate_march_inputs(rays_o, rays_d, t_min, t_max, delta0, grid, jitter, cone_angle, max_samples_per_chunk,
+                           shell_start=None, shell_cone_angle=0.0):
     if rays_o.ndim != 2 or rays_o.shape[-1] != 3 or rays_d.shape != rays_o.shape:
         raise ValueError(
             f"rays_o and rays_d must both have shape [num_rays, 3], got {tuple(rays_o.shape)} and "
@@ -71,6 +72,23 @@ def _validate_march_inputs(rays_o, rays_d, t_min, t_max, delta0, grid, jitter, c
         raise ValueError(f"delta0 must be a positive finite step length in world units, got {delta0!r}.")
     if not (isinstance(cone_angle, (int, float)) and math.isfinite(cone_angle) and cone_angle >= 0):
         raise ValueError(f"cone_angle must be a finite number >= 0 (0: uniform steps), got {cone_angle!r}.")
+    if not (isinstance(shell_cone_angle, (int, float)) and math.isfinite(shell_cone_angle) and shell_cone_angle >= 0):
+        raise ValueError(f"shell_cone_angle must be a finite number >= 0 (0: no shell), got {shell_cone_angle!r}.")
+    if shell_cone_angle > 0:
+        if shell_cone_angle < cone_angle:
+            raise ValueError(
+                f"shell_cone_angle ({shell_cone_angle!r}) must be >= cone_angle ({cone_angle!r}): the shell is "
+                "marched with coarser steps than the region inside it, or pass 0 for no shell."
+            )
+        if not isinstance(shell_start, Tensor) or shell_start.shape != (num_rays,) or shell_start.dtype != t_min.dtype:
+            raise ValueError(
+                f"shell_cone_angle > 0 needs shell_start, a [num_rays] = [{num_rays}] tensor of t_min's dtype (where "
+                "each ray leaves the finely resolved region), got "
+                + (f"shape {tuple(shell_start.shape)}, {shell_start.dtype}" if isinstance(shell_start, Tensor)
+                   else repr(shell_start)) + "."
+            )
+        if num_rays > 0 and not torch.isfinite(shell_start).all():
+            raise ValueError("shell_start must be finite (use the ray's t_min for a ray that starts in the shell).")
     if not _is_positive_int(max_samples_per_chunk):
         raise ValueError(f"max_samples_per_chunk must be a positive int, got {max_samples_per_chunk!r}.")
     if isinstance(jitter, Tensor):
@@ -165,6 +183,8 @@ def march_rays(
     max_samples_per_chunk: int = 2**21,
     block_steps: Optional[int] = None,
     coarse: bool = True,
+    shell_start: Optional[Float[Tensor, "num_rays"]] = None,
+    shell_cone_angle: float = 0.0,
 ) -> Tuple[Float[Tensor, "total_samples"], Float[Tensor, "total_samples"], Int[Tensor, "total_samples"]]:
     """March each ray on the ``delta0`` lattice between ``t_min`` and ``t_max``, keeping the samples whose midpoints
     lie in occupied cells; packed, sorted by ray, ``t`` increasing within a ray.
@@ -178,7 +198,9 @@ def march_rays(
         \\text{emit } k \\iff \\tfrac{t_k + t_{k+1}}{2} < t_{\\max}
         \\ \\wedge\\ \\text{occupied}\\big(o + \\tfrac{t_k + t_{k+1}}{2} d\\big)
 
-    with ``offset`` the per-ray jitter in [0, 1) (0 when ``jitter=False``) and ``c = cone_angle``. This is
+    with ``offset`` the per-ray jitter in [0, 1) (0 when ``jitter=False``) and ``c = cone_angle``; past a ray's
+    ``shell_start`` (when ``shell_cone_angle > cone_angle``) ``c = shell_cone_angle``: coarser steps where the field is
+    coarse (an unbounded scene's contracted shell; :class:`~poro_nerfstudio.lattice.Lattice`). This is
     nerfacc's ``traverse_grids`` rule: every sample has its full length, so the last one may end past ``t_max``
     by less than half a step, and ``[t_min, t_0)`` is not covered (less than one step; the jittered start). The
     lattice does not depend on the grid (nerfacc keeps stepping through empty cells), so the grid only removes
@@ -217,11 +239,15 @@ def march_rays(
         block_steps: steps per block; None picks :func:`auto_block_steps` with a grid and ``FLAT_BLOCK_STEPS``
             without one. Sets the speed only, never the samples.
         coarse: run the coarse pass (with a grid and ``block_steps >= 2``). Sets the speed only.
+        shell_start: per-ray ``t`` from which ``shell_cone_angle`` applies (finite, t_min's dtype), or None.
+        shell_cone_angle: step growth past ``shell_start``, ``>= cone_angle``; 0, or equal to ``cone_angle``: no
+            shell (the two-phase lattice).
 
     Returns:
         ``t_starts``, ``t_ends`` in the rays' dtype and ``ray_indices`` (long), each [total_samples].
     """
-    _validate_march_inputs(rays_o, rays_d, t_min, t_max, delta0, grid, jitter, cone_angle, max_samples_per_chunk)
+    _validate_march_inputs(rays_o, rays_d, t_min, t_max, delta0, grid, jitter, cone_angle, max_samples_per_chunk,
+                           shell_start, shell_cone_angle)
     if block_steps is not None and not _is_positive_int(block_steps):
         raise ValueError(f"block_steps must be a positive int or None (automatic), got {block_steps!r}.")
     num_rays = rays_o.shape[0]
@@ -232,7 +258,8 @@ def march_rays(
         return _empty(t_min)
 
     valid = t_max > t_min
-    lattice = Lattice(torch.where(valid, t_min, 0.0) + offsets * delta0, delta0, cone_angle)
+    lattice = Lattice(torch.where(valid, t_min, 0.0) + offsets * delta0, delta0, cone_angle,
+                      shell_start if shell_cone_angle > 0 else None, float(shell_cone_angle))
     k_lo, k_hi = _step_range(rays_o, rays_d, t_min, t_max, valid, lattice, grid)
 
     if grid is not None:
@@ -307,21 +334,24 @@ def _emit_blocks(rays: _Rays, grid: Optional[OccupancyGrid], ray: Tensor, k_star
 
 
 def reference_march_rays(rays_o, rays_d, t_min, t_max, delta0, grid=None, jitter=False, cone_angle=0.0,
-                         max_samples_per_chunk=2**21) -> Tuple[Tensor, Tensor, Tensor]:
+                         max_samples_per_chunk=2**21, shell_start=None,
+                         shell_cone_angle=0.0) -> Tuple[Tensor, Tensor, Tensor]:
     """Slow twin of :func:`march_rays`: a per-ray Python loop that steps ``t`` as nerfacc does, in float64.
 
     Arguments, their shapes and defaults, and the outputs: those of :func:`march_rays` (without its speed knobs
     ``block_steps`` and ``coarse``).
 
-    ``t_{k+1} = t_k + max(delta0, c t_k)``, written as ``t_0 + (k+1) delta0`` while the step is ``delta0`` (the same
+    ``t_{k+1} = t_k + max(delta0, c t_k)`` (``c = shell_cone_angle`` once ``t_k >= shell_start``), written as ``t_0 + (k+1) delta0`` while the step is ``delta0`` (the same
     closed form as the fast path, so uniform lattices match bit for bit) and as ``t_k + c t_k`` after (nerfacc's
     accumulation, so cone lattices match to rounding). Every midpoint below ``t_max`` is looked up with
     :func:`poro_nerfstudio.occupancy.reference_occupied`'s per-point rule. ``max_samples_per_chunk`` is ignored
     (nothing is batched).
     """
-    _validate_march_inputs(rays_o, rays_d, t_min, t_max, delta0, grid, jitter, cone_angle, max_samples_per_chunk)
+    _validate_march_inputs(rays_o, rays_d, t_min, t_max, delta0, grid, jitter, cone_angle, max_samples_per_chunk,
+                           shell_start, shell_cone_angle)
     num_rays = rays_o.shape[0]
     offsets = _offsets(jitter, num_rays, t_min).tolist()
+    shell = shell_start.tolist() if shell_cone_angle > cone_angle else [math.inf] * num_rays
     if grid is not None:
         binaries = grid.binaries.tolist()
         lo, hi = grid.aabbs[0, :3].tolist(), grid.aabbs[0, 3:].tolist()
@@ -335,10 +365,11 @@ def reference_march_rays(rays_o, rays_d, t_min, t_max, delta0, grid=None, jitter
         t0 = lo_t + offsets[r] * delta0
         t, k = t0, 0
         while True:
-            if cone_angle * t <= delta0:
+            c = shell_cone_angle if t >= shell[r] else cone_angle
+            if c * t <= delta0:
                 t_next = t0 + (k + 1) * delta0
             else:
-                t_next = t + cone_angle * t
+                t_next = t + c * t
             mid = (t + t_next) * 0.5
             if not mid < hi_t:
                 break

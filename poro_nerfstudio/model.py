@@ -67,6 +67,8 @@ class PoroNerfactoModel(Model):
         diagonal = float((aabb[1] - aabb[0]).norm())
         self.delta0 = cfg.delta0 if cfg.delta0 is not None else diagonal / 512
         self.cone_angle = self._per_scene(cfg.cone_angle, 0.0, 1.0 / 256 if surround else 1.0 / 32)
+        shell = self._per_scene(cfg.shell_cone_angle, 0.0, max(1.0 / 32, self.cone_angle))
+        self.shell_cone_angle = shell if shell > self.cone_angle else 0.0  # 0: no shell (march_rays' two phases)
         background = None if cfg.background_color == "auto" else cfg.background_color
         self.background_color = self._per_scene(background, "white", "random")
         self.min_weight = self._per_scene(cfg.min_weight, 0.0, 1e-3)
@@ -230,10 +232,14 @@ class PoroNerfactoModel(Model):
         t_min = t_min.clamp(min=self.near_plane)
         t_max = torch.where(hit, t_max.clamp(max=self.config.far_plane), t_min)
         jitter = torch.rand(num_rays, device=rays_o.device) if self.training else False
+        shell_start = None
+        if self.shell_cone_angle > 0:  # coarser steps once a ray has left the field's cube (level 0 of the grid)
+            _, t_exit, in_cube = ray_aabb_intersect(rays_o, rays_d, self.occupancy_grid.aabbs[0])
+            shell_start = torch.where(in_cube, t_exit, t_min)
         t_starts, t_ends, ray_indices = march_rays(
             rays_o, rays_d, t_min, t_max, self.delta0,
             grid=self.occupancy_grid if self.config.skip_empty_space else None, jitter=jitter,
-            cone_angle=self.cone_angle,
+            cone_angle=self.cone_angle, shell_start=shell_start, shell_cone_angle=self.shell_cone_angle,
         )
         marched = PackedSamples(rays_o, rays_d, ray_indices, t_starts, t_ends, t_ends - t_starts)
         thinned = thin_samples(ray_indices, t_starts, t_ends, num_rays, self.max_samples_per_ray, jitter=self.training)

@@ -41,6 +41,7 @@ class PoroNerfactoModelConfig(ModelConfig):
     ``grid_levels``                   1                    4 (box x 8)           nerfacc's cascade for unbounded scenes
     ``cone_angle``                    0                    1/256 around, 1/32    horns +0.5 dB, dtu_scan65 -5.3 dB at 1/32
                                                            facing
+    ``shell_cone_angle``              0 (no shell)         1/32                  dtu_scan65's marched samples
     ``background_color``              white                random                horns, 300 s: +1.4 dB over white
     ``min_weight``                    0                    1e-3                  nerfacc's ``alpha_thre``'s role
     ``max_samples_per_ray``           0 (no budget)        48                    horns: 10 s per step without it
@@ -94,6 +95,16 @@ class PoroNerfactoModelConfig(ModelConfig):
     its cameras can see: on horns at 300 s, 1/32 gave +0.5 dB with 64% more steps and half the render time; on
     dtu_scan65, a surround capture, it cost 5.3 dB (``benchmarks/results/real_cone_*.md``). The compositing is
     step-aware, so results stay consistent."""
+    shell_cone_angle: Optional[float] = None
+    """Step growth past the finely resolved cube (the contracted shell of an unbounded scene), where a ray's step is
+    ``max(delta0, shell_cone_angle * t)`` instead of ``cone_angle``'s (:class:`poro_nerfstudio.lattice.Lattice`): the
+    field there is coarse in world space (a contracted cell at inf-norm radius r spans ~r^2 times a cube cell), so
+    fine steps buy little. Must be >= ``cone_angle`` when set; equal to it, or 0: no shell. None: 0 for bounded
+    scenes (their march box is the field's box: no shell), 1/32 for unbounded ones, never below ``cone_angle``
+    (so horns, marched at 1/32 throughout, has no shell). On dtu_scan65 (cube 1/256) 57% of the marched samples lay
+    in the shell, almost all behind the surface, and took half of each ray's ``max_samples_per_ray`` budget; with
+    the shell at 1/32 the marched samples per ray halve (231 -> 117) and the budget goes to the cube
+    (docs/real_captures.md, eighth session)."""
     # -- hash grid and MLPs
     num_levels: int = 16
     """Hash-grid levels."""
@@ -268,5 +279,11 @@ class PoroNerfactoModelConfig(ModelConfig):
             raise ValueError(f"--pipeline.model.focus-margin must be > 0 (1: the focus cube itself), got {self.focus_margin}.")
         if not self.normals_step >= 0:
             raise ValueError(f"--pipeline.model.normals-step must be >= 0 (0: the exact gradient), got {self.normals_step}.")
+        shell, cone = self.shell_cone_angle, self.cone_angle
+        if shell is not None and not (shell == 0 or (shell > 0 and (cone is None or shell >= cone))):
+            raise ValueError(
+                f"--pipeline.model.shell-cone-angle ({self.shell_cone_angle}) must be 0 (no shell) or >= "
+                f"--pipeline.model.cone-angle ({self.cone_angle}): the shell is never marched finer than the cube."
+            )
         if self.occ_update_every < 1 or self.grid_resolution < 1:
             raise ValueError("--pipeline.model.occ-update-every and --pipeline.model.grid-resolution must be >= 1.")

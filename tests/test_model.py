@@ -167,16 +167,17 @@ def test_per_scene_defaults(bounded, spread):
     model = PoroNerfactoModelConfig().setup(scene_box=scene_box, num_train_data=4, metadata=metadata)
     cone = 1 / 256 if spread >= SURROUND_SPREAD else 1 / 32
     expected = (
-        dict(background_color="white", min_weight=0.0, distortion_loss_mult=0.0, cone_angle=0.0, levels=1)
+        dict(background_color="white", min_weight=0.0, distortion_loss_mult=0.0, cone_angle=0.0, levels=1, shell=0.0)
         if bounded
-        else dict(background_color="random", min_weight=1e-3, distortion_loss_mult=0.002, cone_angle=cone, levels=4)
+        else dict(background_color="random", min_weight=1e-3, distortion_loss_mult=0.002, cone_angle=cone, levels=4,
+                  shell=1 / 32 if cone < 1 / 32 else 0.0)  # 0: the shell's steps equal the cube's (no third phase)
     )
     assert model.max_samples_per_ray == (0 if bounded else 48)
     assert model.eval_normals == bounded  # export outputs: off where whole-image renders are the slow part
     assert model.field.encoding.max_res == (1024 if bounded else 512)
     got = dict(background_color=model.background_color, min_weight=model.min_weight,
                distortion_loss_mult=model.distortion_loss_mult, cone_angle=model.cone_angle,
-               levels=model.occupancy_grid.levels)  # fmt: skip
+               levels=model.occupancy_grid.levels, shell=model.shell_cone_angle)  # fmt: skip
     assert got == expected
     assert (model.field.spatial_distortion is None) == bounded
     assert model.field.embedding_appearance is None  # off for every scene by default

@@ -138,6 +138,21 @@ def test_march_worked_example_cone():
     torch.testing.assert_close(t_e - t_s, torch.clamp(0.5 * t_s, min=0.1), rtol=1e-14, atol=0)  # nerfacc's dt rule
 
 
+def test_march_worked_example_shell():
+    # delta0 = 0.1, no cone inside, c = 0.5 from t = 0.25: t = 0, .1, .2 (below 0.25: delta0), .3 (0.5 * 0.3 = 0.15),
+    # then x1.5: .45, .675, 1.0125, 1.51875, 2.278125. Midpoints up to 1.8984375 are below 2: 8 samples.
+    o, d = torch.zeros(1, 3, dtype=F64), torch.tensor([[0.0, 0.0, 1.0]], dtype=F64)
+    t_s, t_e, _ = march_rays(o, d, torch.tensor([0.0], dtype=F64), torch.tensor([2.0], dtype=F64), 0.1,
+                             shell_start=torch.tensor([0.25], dtype=F64), shell_cone_angle=0.5)
+    expected = torch.tensor([0.0, 0.1, 0.2, 0.3, 0.45, 0.675, 1.0125, 1.51875, 2.278125], dtype=F64)
+    torch.testing.assert_close(t_s, expected[:-1], rtol=1e-15, atol=1e-16)
+    torch.testing.assert_close(t_e, expected[1:], rtol=1e-15, atol=1e-16)
+    # The same ray with the shell past its end is the uniform lattice: 20 steps of 0.1.
+    t_s, _, _ = march_rays(o, d, torch.tensor([0.0], dtype=F64), torch.tensor([2.0], dtype=F64), 0.1,
+                           shell_start=torch.tensor([5.0], dtype=F64), shell_cone_angle=0.5)
+    assert t_s.shape == (20,)
+
+
 def test_ray_aabb_intersect_worked_examples():
     box = torch.tensor([-1.0, -1.0, -1.0, 1.0, 1.0, 1.0], dtype=F64)
     rays_o = torch.tensor([[-3.0, 0.0, 0.0], [-3.0, 2.0, 0.0], [0.0, 0.0, 0.0], [-3.0, 1.0, 0.0], [3.0, 0.0, 0.0]],
@@ -238,6 +253,38 @@ def test_march_matches_reference_random_rays(levels, res, cone_angle):
     assert fast[0].shape[0] > 100  # the grid is sparse but not empty along these rays
     assert not (fast[2] < 5).any()
     assert_same_samples(fast, ref, exact=cone_angle == 0)
+
+
+@pytest.mark.parametrize("levels,res,cone_angle,shell_cone_angle", [
+    (1, 40, 0.0, 0.05), (2, 48, 0.01, 0.05), (3, 32, 1 / 256, 1 / 32), (3, 32, 1 / 32, 1 / 32),
+])
+def test_shell_march_matches_reference_random_rays(levels, res, cone_angle, shell_cone_angle):
+    """Steps of ``max(delta0, c t)`` with ``c`` switching to ``shell_cone_angle`` at each ray's ``shell_start`` (some
+    before the ray's start, some past its end, the rest in between): the closed-form lattice against the loop."""
+    grid = random_sparse_grid(res, levels, seed=levels * 100 + res)
+    rays_o, rays_d = rays_towards_centre(60, seed=res, radius=1.3 * 2.0 ** (levels - 1), spread=2.0 ** (levels - 1))
+    rays_o[:10] *= 0.2
+    t_min, t_max = bounds(grid, rays_o, rays_d)
+    gen = torch.Generator().manual_seed(11)
+    shell = t_min + torch.rand(60, generator=gen, dtype=F64) * (t_max - t_min)
+    shell[:6] = t_min[:6] - 1.0
+    shell[6:12] = t_max[6:12] + 1.0
+    jitter = torch.rand(60, generator=gen, dtype=F64)
+    kw = dict(grid=grid, jitter=jitter, cone_angle=cone_angle, shell_start=shell, shell_cone_angle=shell_cone_angle)
+    fast = march_rays(rays_o, rays_d, t_min, t_max, 0.03, **kw)
+    ref = reference_march_rays(rays_o, rays_d, t_min, t_max, 0.03, **kw)
+    assert fast[0].shape[0] > 100
+    assert_same_samples(fast, ref, exact=cone_angle == shell_cone_angle == 0)
+    t_s, t_e, ray = fast
+    c = torch.where(t_s >= shell[ray], torch.tensor(shell_cone_angle, dtype=F64), torch.tensor(cone_angle, dtype=F64))
+    torch.testing.assert_close(t_e - t_s, torch.clamp(c * t_s, min=0.03), rtol=1e-9, atol=0)
+    if shell_cone_angle > cone_angle:  # the shell's coarser steps remove samples
+        assert t_s.shape[0] < march_rays(rays_o, rays_d, t_min, t_max, 0.03, grid=grid, jitter=jitter,
+                                         cone_angle=cone_angle)[0].shape[0]
+    for chunk, coarse, block in [(7, True, None), (1000, False, None), (2**21, True, 3)]:
+        out = march_rays(rays_o, rays_d, t_min, t_max, 0.03, max_samples_per_chunk=chunk, coarse=coarse,
+                         block_steps=block, **kw)
+        assert_same_samples(out, fast, exact=True)
 
 
 @pytest.mark.parametrize("levels,res", [(1, 64), (1, 44), (2, 48), (3, 32)])
@@ -478,6 +525,11 @@ def test_infinite_far_is_clipped_by_the_grid_and_rejected_without_one():
         (dict(t_max=torch.tensor([1.0, 1.0], dtype=F64)), TypeError),
         (dict(rays_o=torch.zeros(2, 2)), ValueError),
         (dict(block_steps=0), ValueError),
+        (dict(shell_cone_angle=0.05), ValueError),  # no shell_start
+        (dict(shell_cone_angle=0.05, shell_start=torch.zeros(3)), ValueError),
+        (dict(shell_cone_angle=0.05, shell_start=torch.tensor([0.5, math.nan])), ValueError),
+        (dict(shell_cone_angle=0.01, cone_angle=0.05, shell_start=torch.zeros(2)), ValueError),  # finer than inside
+        (dict(shell_cone_angle=-1.0), ValueError),
     ],
 )
 def test_bad_arguments_raise(kwargs, error):
