@@ -170,6 +170,10 @@ STUDIES: Dict[str, Study] = {
             ("no shell (shell cone angle 0)", ((M + "shell_cone_angle", 0.0),)),  # dtu_scan65: 1/256 to the grid's end
             ("shell cone angle 1/16", ((M + "shell_cone_angle", 1 / 16),)),
             ("budget 96 samples per ray", ((M + "max_samples_per_ray", 96),)),
+            # the field's learning rate reaches its final value (1e-3) by the step a 300 s / 600 s run gets to, instead
+            # of at step 5,000 (the method config's schedule, which a 300-600 s run meets a sixth to a third of the way)
+            ("lr decay over 750 steps", (("optimizers.fields.scheduler.max_steps", 750),)),
+            ("lr decay over 1,600 steps", (("optimizers.fields.scheduler.max_steps", 1600),)),
         ),
         scenes=("dtu_scan65",),
         points="300",

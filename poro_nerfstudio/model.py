@@ -226,20 +226,21 @@ class PoroNerfactoModel(Model):
 
     @torch.no_grad()
     def _march(self, rays_o: Tensor, rays_d: Tensor) -> PackedSamples:
-        """Steps 1-2: the marched samples in occupied cells (jittered in training), thinned to the per-ray budget."""
+        """Steps 1-2: the marched samples in occupied cells (jittered in training; in rendering, and in training with
+        ``shell_in_training``, with coarser steps past the field's cube), thinned to the per-ray budget."""
         num_rays = rays_o.shape[0]
         t_min, t_max, hit = ray_aabb_intersect(rays_o, rays_d, self.march_aabb)
         t_min = t_min.clamp(min=self.near_plane)
         t_max = torch.where(hit, t_max.clamp(max=self.config.far_plane), t_min)
         jitter = torch.rand(num_rays, device=rays_o.device) if self.training else False
-        shell_start = None
-        if self.shell_cone_angle > 0:  # coarser steps once a ray has left the field's cube (level 0 of the grid)
+        shell_start, shell = None, self.shell_cone_angle if not self.training or self.config.shell_in_training else 0.0
+        if shell > 0:  # coarser steps once a ray has left the field's cube (level 0 of the grid)
             _, t_exit, in_cube = ray_aabb_intersect(rays_o, rays_d, self.occupancy_grid.aabbs[0])
             shell_start = torch.where(in_cube, t_exit, t_min)
         t_starts, t_ends, ray_indices = march_rays(
             rays_o, rays_d, t_min, t_max, self.delta0,
             grid=self.occupancy_grid if self.config.skip_empty_space else None, jitter=jitter,
-            cone_angle=self.cone_angle, shell_start=shell_start, shell_cone_angle=self.shell_cone_angle,
+            cone_angle=self.cone_angle, shell_start=shell_start, shell_cone_angle=shell,
         )
         marched = PackedSamples(rays_o, rays_d, ray_indices, t_starts, t_ends, t_ends - t_starts)
         thinned = thin_samples(ray_indices, t_starts, t_ends, num_rays, self.max_samples_per_ray, jitter=self.training)

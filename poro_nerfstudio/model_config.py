@@ -41,7 +41,7 @@ class PoroNerfactoModelConfig(ModelConfig):
     ``grid_levels``                   1                    4 (box x 8)           nerfacc's cascade for unbounded scenes
     ``cone_angle``                    0                    1/256 around, 1/32    horns +0.5 dB, dtu_scan65 -5.3 dB at 1/32
                                                            facing
-    ``shell_cone_angle``              0 (no shell)         1/32                  dtu_scan65's marched samples
+    ``shell_cone_angle`` (rendering)  0 (no shell)         1/32                  dtu_scan65's renders
     ``background_color``              white                random                horns, 300 s: +1.4 dB over white
     ``min_weight``                    0                    1e-3                  nerfacc's ``alpha_thre``'s role
     ``max_samples_per_ray``           0 (no budget)        48                    horns: 10 s per step without it
@@ -99,12 +99,18 @@ class PoroNerfactoModelConfig(ModelConfig):
     """Step growth past the finely resolved cube (the contracted shell of an unbounded scene), where a ray's step is
     ``max(delta0, shell_cone_angle * t)`` instead of ``cone_angle``'s (:class:`poro_nerfstudio.lattice.Lattice`): the
     field there is coarse in world space (a contracted cell at inf-norm radius r spans ~r^2 times a cube cell), so
-    fine steps buy little. Must be >= ``cone_angle`` when set; equal to it, or 0: no shell. None: 0 for bounded
-    scenes (their march box is the field's box: no shell), 1/32 for unbounded ones, never below ``cone_angle``
-    (so horns, marched at 1/32 throughout, has no shell). On dtu_scan65 (cube 1/256) 57% of the marched samples lay
-    in the shell, almost all behind the surface, and took half of each ray's ``max_samples_per_ray`` budget; with
-    the shell at 1/32 the marched samples per ray halve (231 -> 117) and the budget goes to the cube
+    fine steps buy little. Applies when rendering, and in training only with ``shell_in_training``. Must be >=
+    ``cone_angle`` when set; equal to it, or 0: no shell. None: 0 for bounded scenes (their march box is the field's
+    box: no shell), 1/32 for unbounded ones, never below ``cone_angle`` (so horns, marched at 1/32 throughout, has
+    no shell). On dtu_scan65 (cube 1/256) 57% of the marched samples lay in the shell, almost all behind the
+    surface, and took half of each ray's ``max_samples_per_ray`` budget: rendering its 600 s checkpoint with the
+    shell at 1/32 halves the marched samples (231 -> 117 per ray) and gives the budget to the cube
     (docs/real_captures.md, eighth session)."""
+    shell_in_training: bool = False
+    """Use ``shell_cone_angle`` in training too. Off: training marches at ``cone_angle`` to the grid's end, so the
+    budget thins the cube's samples more and each step evaluates fewer: on dtu_scan65 at 300 s (seed 42) 21.73 dB
+    at 752 steps without, 20.93 dB at 669 steps with it (27.2 against 19.7 evaluated samples per ray;
+    ``benchmarks/results/real_shell_dtu_scan65.md``)."""
     # -- hash grid and MLPs
     num_levels: int = 16
     """Hash-grid levels."""

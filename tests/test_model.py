@@ -18,6 +18,7 @@ from nerfstudio.cameras.rays import RayBundle
 from nerfstudio.data.scene_box import SceneBox
 
 from poro_nerfstudio.scene import SCENE_BOUNDED_KEY, SCENE_NEAR_KEY, SCENE_REGION_KEY, SCENE_SPREAD_KEY, SURROUND_SPREAD
+from poro_nerfstudio.geometry import ray_aabb_intersect
 from poro_nerfstudio.model_config import PoroNerfactoModelConfig
 
 BOX = 1.5  # the Blender scene box, [-1.5, 1.5]^3
@@ -306,3 +307,30 @@ def test_rendering_reuses_the_selection_pass_and_gives_the_two_pass_image(min_we
     assert calls["points"] - reused_calls == kept, "the no-grad path must skip exactly the second evaluation"
     for key in ("rgb", "accumulation", "depth"):
         torch.testing.assert_close(reused[key], two_pass[key].detach(), rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("shell_in_training", [False, True])
+def test_shell_steps_apply_in_rendering_and_only_optionally_in_training(shell_in_training, monkeypatch):
+    """An unbounded scene's rays march past the field's cube with ``shell_cone_angle`` (1/32 by default) when
+    rendering; in training only with ``shell_in_training``. The shell starts where each ray leaves the cube."""
+    import poro_nerfstudio.model as model_module
+
+    scene_box = SceneBox(aabb=torch.tensor([[-1.0] * 3, [1.0] * 3]))
+    model = PoroNerfactoModelConfig(bounded=False, cone_angle=1 / 256, shell_in_training=shell_in_training).setup(
+        scene_box=scene_box, num_train_data=4, metadata={SCENE_BOUNDED_KEY: False})
+    seen = []
+    real = model_module.march_rays
+    monkeypatch.setattr(model_module, "march_rays", lambda *a, **k: seen.append(dict(k, t_min=a[2])) or real(*a, **k))
+    rays = camera_rays(4)
+    for training in (True, False):
+        model.train(training)
+        with torch.no_grad():
+            model.get_outputs(rays)
+    train_kw, render_kw = seen
+    assert render_kw["shell_cone_angle"] == 1 / 32
+    assert train_kw["shell_cone_angle"] == (1 / 32 if shell_in_training else 0.0)
+    # The camera at (0, -4, 0.5) looks at the origin: the rays through the cube [-1, 1]^3 leave it at t = 3.4-5.2; the
+    # others are in the shell from their start.
+    _, t_exit, hit = ray_aabb_intersect(rays.origins, rays.directions, model.occupancy_grid.aabbs[0])
+    assert 0 < hit.sum() < hit.numel() and (t_exit[hit] > 3.3).all()
+    torch.testing.assert_close(render_kw["shell_start"], torch.where(hit, t_exit, render_kw["t_min"]))
