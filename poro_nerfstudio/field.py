@@ -14,7 +14,7 @@ model can run the colour head only on the samples that survive empty-space skipp
 
 Where it breaks:
 - positions are normalised to ``[0, 1]^3`` by the scene box (bounded scenes) or, in unbounded scenes, mapped by the
-  box onto ``[-1, 1]^3``, contracted by nerfstudio's ``SceneContraction`` into ``[-2, 2]^3`` and then mapped to
+  box onto ``[-1, 1]^3``, contracted by nerfstudio's ``SceneContraction`` (:class:`~poro_nerfstudio.contraction.InfNormContraction`) into ``[-2, 2]^3`` and then mapped to
   ``[0, 1]^3``. Points outside the box are
   clamped onto it, so the field is constant outside; the marcher never samples there for bounded scenes.
 - The field runs in float32. Logits are unbounded: the renderer, not the field, keeps them finite downstream.
@@ -71,7 +71,7 @@ class PoroField(nn.Module):
         geo_feat_dim: features passed from the rho MLP to the colour head.
         num_layers_color, hidden_dim_color: the colour MLP's hidden layers and width.
         sh_degree: spherical-harmonics bands for the view direction (4 bands = 16 numbers).
-        spatial_distortion: e.g. ``SceneContraction(order=inf)`` for unbounded scenes; ``None`` for bounded ones.
+        spatial_distortion: e.g. ``InfNormContraction()`` for unbounded scenes; ``None`` for bounded ones.
         num_images, appearance_embedding_dim: per-image appearance codes (0 disables them).
         logit_bias: added to the rho head, so that a fresh field is mostly transparent (see :func:`initial_logit`).
             Porosity activation only.

@@ -26,11 +26,11 @@ from torch.nn import Parameter
 from nerfstudio.cameras.camera_optimizers import CameraOptimizerConfig
 from nerfstudio.cameras.rays import RayBundle
 from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttributes, TrainingCallbackLocation
-from nerfstudio.field_components.spatial_distortions import SceneContraction
 from nerfstudio.models.base_model import Model
 from nerfstudio.utils import colormaps
 
 from poro_nerfstudio import compositing, diagnostics, host_memory, losses, regularizers
+from poro_nerfstudio.contraction import InfNormContraction
 from poro_nerfstudio.scene import SCENE_BOUNDED_KEY, SCENE_NEAR_KEY, SCENE_REGION_KEY, SCENE_SPREAD_KEY, SURROUND_SPREAD
 from poro_nerfstudio.field import PoroField, initial_logit
 from poro_nerfstudio.geometry import ray_aabb_intersect
@@ -95,7 +95,7 @@ class PoroNerfactoModel(Model):
             num_layers_color=cfg.num_layers_color,
             hidden_dim_color=cfg.hidden_dim_color,
             sh_degree=cfg.sh_degree,
-            spatial_distortion=None if self.bounded else SceneContraction(order=float("inf")),
+            spatial_distortion=None if self.bounded else InfNormContraction(),
             num_images=self.num_train_data if use_appearance else 0,
             appearance_embedding_dim=cfg.appearance_embedding_dim,
             logit_bias=initial_logit(diagonal, self.delta0, cfg.init_accumulation),
