@@ -9,9 +9,9 @@ which maps all of space onto the cube ``[-2, 2]^3`` (unbounded scenes' fields, :
 
 :class:`InfNormContraction` is nerfstudio's class with one change: the norm is ``x.abs().amax(-1)`` instead of
 ``torch.linalg.norm(x, ord=inf, dim=-1)``. The two are the same number (a maximum of absolute values is exact), so
-the output is bit for bit nerfstudio's (its own class is the reference twin, ``tests/test_contraction.py``), but on
-a CPU ``linalg.norm``'s inf-norm over a length-3 axis took 24 ms per 130,000 points against 0.4 ms: a tenth of a
-horns render (docs/real_captures.md, eighth session). NaN propagates as in nerfstudio's (``amax`` keeps NaN).
+the output is bit for bit nerfstudio's (its own class is the reference twin, ``tests/test_contraction.py``), while
+on a CPU ``linalg.norm``'s inf norm over a length-3 axis is about 60x slower than ``amax`` (measured in
+docs/real_captures.md). NaN propagates as in nerfstudio's (``amax`` keeps NaN).
 Gaussians (mip-NeRF's conical frusta) go to nerfstudio's code unchanged; this model never passes them.
 """
 

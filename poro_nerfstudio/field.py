@@ -14,9 +14,9 @@ model can run the colour head only on the samples that survive empty-space skipp
 
 Where it breaks:
 - positions are normalised to ``[0, 1]^3`` by the scene box (bounded scenes) or, in unbounded scenes, mapped by the
-  box onto ``[-1, 1]^3``, contracted by nerfstudio's ``SceneContraction`` (:class:`~poro_nerfstudio.contraction.InfNormContraction`) into ``[-2, 2]^3`` and then mapped to
-  ``[0, 1]^3``. Points outside the box are
-  clamped onto it, so the field is constant outside; the marcher never samples there for bounded scenes.
+  box onto ``[-1, 1]^3``, contracted into ``[-2, 2]^3`` by nerfstudio's ``SceneContraction`` in the inf norm
+  (:class:`~poro_nerfstudio.contraction.InfNormContraction`) and then mapped to ``[0, 1]^3``. Points outside the
+  box are clamped onto it, so the field is constant outside; the marcher never samples there for bounded scenes.
 - The field runs in float32. Logits are unbounded: the renderer, not the field, keeps them finite downstream.
 """
 

@@ -1,8 +1,9 @@
 """The marcher's per-ray lattice of step boundaries ``t_k``, in closed form.
 
 :func:`poro_nerfstudio.marching.march_rays` steps every ray on this lattice (uniform steps of ``delta0``, or cone
-steps that grow with distance). Writing ``t_k`` in closed form, rather than accumulating ``t += dt``, lets the marcher
-compute any block of steps independently, and makes ``t_ends`` of step ``k`` exactly ``t_starts`` of step ``k + 1``.
+steps that grow with distance, faster again past a per-ray ``shell_start``). Writing ``t_k`` in closed form, rather
+than accumulating ``t += dt``, lets the marcher compute any block of steps independently, and makes ``t_ends`` of
+step ``k`` exactly ``t_starts`` of step ``k + 1``.
 """
 
 from __future__ import annotations
@@ -24,13 +25,16 @@ class Lattice:
         t_{k+1} = t_k + \\max(\\delta_0,\\ c(t_k)\\, t_k), \\qquad
         c(t) = \\begin{cases} c_1 & t < t_{\\text{shell}} \\\\ c_2 & t \\ge t_{\\text{shell}} \\end{cases}
 
-    with ``c_1 = cone_angle`` and, when ``shell_start`` is given, ``c_2 = shell_cone_angle >= c_1`` past the per-ray
-    ``t_shell`` (where the ray leaves the finely resolved region). With ``c = 0`` everywhere this is
+    with ``c_1 = cone_angle`` and, when ``shell_start`` is given, ``c_2 = shell_cone_angle >= c_1`` from the per-ray
+    ``t_shell`` on (where the ray leaves the finely resolved region). With ``c = 0`` everywhere this is
     ``t_k = t_0 + k \\delta_0``. Otherwise the lattice has up to three phases, each in closed form: linear steps of
-    ``delta0`` up to the first index ``K_A`` past ``L = min(delta0 / c_1, max(t_shell, delta0 / c_2))``; geometric
-    growth by ``1 + c_1`` up to the first index ``K_B`` at or past ``t_shell``; geometric growth by ``1 + c_2``
-    after. Without a shell (or with ``c_2 = c_1``) the last phase is absent, and the lattice is the two-phase one
-    ``t_k = t_0 + k delta0`` for ``k <= K`` and ``t_k = t_K (1 + c)^{k - K}`` beyond.
+    ``delta0`` up to ``K_A``, the first index with ``t_k > delta0 / c_1``, or with ``t_k >= t_shell`` and
+    ``t_k > delta0 / c_2``; geometric growth by ``1 + c_1`` up to the first index ``K_B`` with ``t_k >= t_shell``;
+    geometric growth by ``1 + c_2`` after. Without a shell (or with ``c_2 = c_1``) the last phase is absent, and the
+    lattice is the two-phase one ``t_k = t_0 + k delta0`` for ``k <= K`` and ``t_k = t_K (1 + c)^{k - K}`` beyond.
+
+    Example: ``delta0 = 0.1``, ``c_1 = 0.01``, ``c_2 = 0.5``, ``t_0 = t_shell = 1``: ``t_0`` is in the shell and
+    ``0.5 t_0 > delta0``, so the steps grow at once: 1, 1.5, 2.25, ...
 
     Where it breaks: phase boundaries are decided in float64 against ``delta0 / c`` and ``t_shell``; a lattice point
     within rounding of one may fall on the other side than a step-by-step loop puts it (ties only).
@@ -56,10 +60,15 @@ class Lattice:
         """The three-phase lattice's boundaries: ``K_A``, ``t_A = t_{K_A}``, ``K_B``, ``t_B = t_{K_B}`` per ray."""
         delta0, c1, c2 = self.delta0, self.cone_angle, shell_cone_angle
         t0_64, shell_64 = self.t0.to(torch.float64), shell_start.to(torch.float64)
-        linear_end = torch.clamp(shell_64, min=delta0 / c2)
+        # The loop's rule: step k is linear unless t_k > delta0 / c1, or t_k >= t_shell and t_k > delta0 / c2.
+        def first_past(t: float) -> Tensor:  # the first k with t0 + k delta0 > t
+            return torch.where(t0_64 > t, 0.0, torch.floor((t - t0_64) / delta0) + 1)
+
+        reaches_shell = torch.ceil((shell_64 - t0_64) / delta0).clamp(min=0)  # the first k with t_k >= t_shell
+        k_a = torch.maximum(reaches_shell, first_past(delta0 / c2))
         if c1 > 0:
-            linear_end = linear_end.clamp(max=delta0 / c1)
-        k_a = torch.where(t0_64 > linear_end, 0.0, torch.floor((linear_end - t0_64) / delta0) + 1).clamp(max=2.0**62)
+            k_a = torch.minimum(k_a, first_past(delta0 / c1))
+        k_a = k_a.clamp(max=2.0**62)
         t_a = t0_64 + k_a * delta0
         self.log_growth = math.log1p(c1)
         self.shell_log_growth = math.log1p(c2)

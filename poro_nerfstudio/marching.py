@@ -74,18 +74,19 @@ def _validate_march_inputs(rays_o, rays_d, t_min, t_max, delta0, grid, jitter, c
         raise ValueError(f"cone_angle must be a finite number >= 0 (0: uniform steps), got {cone_angle!r}.")
     if not (isinstance(shell_cone_angle, (int, float)) and math.isfinite(shell_cone_angle) and shell_cone_angle >= 0):
         raise ValueError(f"shell_cone_angle must be a finite number >= 0 (0: no shell), got {shell_cone_angle!r}.")
-    if shell_cone_angle > 0:
-        if shell_cone_angle < cone_angle:
+    if 0 < shell_cone_angle < cone_angle:
+        raise ValueError(
+            f"shell_cone_angle ({shell_cone_angle!r}) must be >= cone_angle ({cone_angle!r}): the shell is marched "
+            "with coarser steps than the region inside it, or pass 0 for no shell."
+        )
+    if shell_cone_angle > cone_angle:  # a shell (equal angles: the two-phase lattice, shell_start unused)
+        ok = isinstance(shell_start, Tensor) and shell_start.shape == (num_rays,) and shell_start.dtype == t_min.dtype
+        if not ok or shell_start.device != t_min.device:
             raise ValueError(
-                f"shell_cone_angle ({shell_cone_angle!r}) must be >= cone_angle ({cone_angle!r}): the shell is "
-                "marched with coarser steps than the region inside it, or pass 0 for no shell."
-            )
-        if not isinstance(shell_start, Tensor) or shell_start.shape != (num_rays,) or shell_start.dtype != t_min.dtype:
-            raise ValueError(
-                f"shell_cone_angle > 0 needs shell_start, a [num_rays] = [{num_rays}] tensor of t_min's dtype (where "
-                "each ray leaves the finely resolved region), got "
-                + (f"shape {tuple(shell_start.shape)}, {shell_start.dtype}" if isinstance(shell_start, Tensor)
-                   else repr(shell_start)) + "."
+                f"shell_cone_angle > cone_angle needs shell_start, a [num_rays] = [{num_rays}] tensor of t_min's dtype "
+                "and device (where each ray leaves the finely resolved region), got "
+                + (f"shape {tuple(shell_start.shape)}, {shell_start.dtype} on {shell_start.device}"
+                   if isinstance(shell_start, Tensor) else repr(shell_start)) + "."
             )
         if num_rays > 0 and not torch.isfinite(shell_start).all():
             raise ValueError("shell_start must be finite (use the ray's t_min for a ray that starts in the shell).")
@@ -341,8 +342,9 @@ def reference_march_rays(rays_o, rays_d, t_min, t_max, delta0, grid=None, jitter
     Arguments, their shapes and defaults, and the outputs: those of :func:`march_rays` (without its speed knobs
     ``block_steps`` and ``coarse``).
 
-    ``t_{k+1} = t_k + max(delta0, c t_k)`` (``c = shell_cone_angle`` once ``t_k >= shell_start``), written as ``t_0 + (k+1) delta0`` while the step is ``delta0`` (the same
-    closed form as the fast path, so uniform lattices match bit for bit) and as ``t_k + c t_k`` after (nerfacc's
+    ``t_{k+1} = t_k + max(delta0, c t_k)`` (``c = shell_cone_angle`` once ``t_k >= shell_start``), written as
+    ``t_0 + (k+1) delta0`` while the step is ``delta0`` (the same closed form as the fast path, so uniform lattices
+    match bit for bit) and as ``t_k + c t_k`` after (nerfacc's
     accumulation, so cone lattices match to rounding). Every midpoint below ``t_max`` is looked up with
     :func:`poro_nerfstudio.occupancy.reference_occupied`'s per-point rule. ``max_samples_per_chunk`` is ignored
     (nothing is batched).

@@ -68,6 +68,11 @@ class PoroNerfactoModel(Model):
         self.delta0 = cfg.delta0 if cfg.delta0 is not None else diagonal / 512
         self.cone_angle = self._per_scene(cfg.cone_angle, 0.0, 1.0 / 256 if surround else 1.0 / 32)
         shell = self._per_scene(cfg.shell_cone_angle, 0.0, max(1.0 / 32, self.cone_angle))
+        if 0 < shell < self.cone_angle:  # only reachable with cone_angle left to the data (the config checks the rest)
+            raise ValueError(
+                f"--pipeline.model.shell-cone-angle ({shell}) is below this scene's cone angle ({self.cone_angle}): the "
+                "shell is never marched finer than the cube. Raise it, pass 0 for no shell, or leave it unset."
+            )
         self.shell_cone_angle = shell if shell > self.cone_angle else 0.0  # 0: no shell (march_rays' two phases)
         background = None if cfg.background_color == "auto" else cfg.background_color
         self.background_color = self._per_scene(background, "white", "random")

@@ -6,6 +6,7 @@ the option table can be read (and validated) without the model's code.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Literal, Optional, Type
 
@@ -103,13 +104,13 @@ class PoroNerfactoModelConfig(ModelConfig):
     ``cone_angle`` when set; equal to it, or 0: no shell. None: 0 for bounded scenes (their march box is the field's
     box: no shell), 1/32 for unbounded ones, never below ``cone_angle`` (so horns, marched at 1/32 throughout, has
     no shell). On dtu_scan65 (cube 1/256) 57% of the marched samples lay in the shell, almost all behind the
-    surface, and took half of each ray's ``max_samples_per_ray`` budget: rendering its 600 s checkpoint with the
-    shell at 1/32 halves the marched samples (231 -> 117 per ray) and gives the budget to the cube
-    (docs/real_captures.md, eighth session)."""
+    surface, and took half of each ray's ``max_samples_per_ray`` budget: rendering a 600 s checkpoint with the
+    shell at 1/32 halved the marched samples (231 -> 117 per ray), gave the budget to the cube and raised test PSNR
+    by 0.54 dB (docs/real_captures.md)."""
     shell_in_training: bool = False
     """Use ``shell_cone_angle`` in training too. Off: training marches at ``cone_angle`` to the grid's end, so the
-    budget thins the cube's samples more and each step evaluates fewer: on dtu_scan65 at 300 s (seed 42) 21.73 dB
-    at 752 steps without, 20.93 dB at 669 steps with it (27.2 against 19.7 evaluated samples per ray;
+    budget thins the cube's samples more and each step evaluates fewer: on dtu_scan65 at 300 s, 21.73 dB at 752
+    steps without, 20.93 dB at 669 steps with it (19.7 against 27.2 evaluated samples per ray;
     ``benchmarks/results/real_shell_dtu_scan65.md``)."""
     # -- hash grid and MLPs
     num_levels: int = 16
@@ -286,7 +287,7 @@ class PoroNerfactoModelConfig(ModelConfig):
         if not self.normals_step >= 0:
             raise ValueError(f"--pipeline.model.normals-step must be >= 0 (0: the exact gradient), got {self.normals_step}.")
         shell, cone = self.shell_cone_angle, self.cone_angle
-        if shell is not None and not (shell == 0 or (shell > 0 and (cone is None or shell >= cone))):
+        if shell is not None and not (shell == 0 or (0 < shell < math.inf and (cone is None or shell >= cone))):
             raise ValueError(
                 f"--pipeline.model.shell-cone-angle ({self.shell_cone_angle}) must be 0 (no shell) or >= "
                 f"--pipeline.model.cone-angle ({self.cone_angle}): the shell is never marched finer than the cube."

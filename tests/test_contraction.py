@@ -45,3 +45,15 @@ def test_gaussians_take_nerfstudios_path():
     ours = InfNormContraction()(Gaussians(mean=mean, cov=cov.clone()))
     theirs = SceneContraction(order=float("inf"))(Gaussians(mean=mean, cov=cov.clone()))
     assert torch.equal(ours.mean, theirs.mean) and torch.equal(ours.cov, theirs.cov)
+
+
+def test_gradients_match_nerfstudio():
+    """The normals differentiate through the contraction: amax's gradient is linalg.norm(inf)'s (both route it to
+    the largest |x_i|; no ties among random points)."""
+    x = points(torch.float64).reshape(-1, 3)[:2000]
+    grads = []
+    for contraction in (InfNormContraction(), SceneContraction(order=float("inf"))):
+        leaf = x.clone().requires_grad_(True)
+        (contraction(leaf) * torch.arange(3, dtype=torch.float64)).sum().backward()
+        grads.append(leaf.grad)
+    torch.testing.assert_close(grads[0], grads[1], rtol=1e-12, atol=1e-300)

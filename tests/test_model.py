@@ -331,6 +331,22 @@ def test_shell_steps_apply_in_rendering_and_only_optionally_in_training(shell_in
     assert train_kw["shell_cone_angle"] == (1 / 32 if shell_in_training else 0.0)
     # The camera at (0, -4, 0.5) looks at the origin: the rays through the cube [-1, 1]^3 leave it at t = 3.4-5.2; the
     # others are in the shell from their start.
-    _, t_exit, hit = ray_aabb_intersect(rays.origins, rays.directions, model.occupancy_grid.aabbs[0])
+    cube = torch.tensor([-1.0, -1.0, -1.0, 1.0, 1.0, 1.0])  # the field's box: level 0 of the grid, not its cascade
+    assert torch.equal(model.occupancy_grid.aabbs[0], cube)
+    _, t_exit, hit = ray_aabb_intersect(rays.origins, rays.directions, cube)
     assert 0 < hit.sum() < hit.numel() and (t_exit[hit] > 3.3).all()
     torch.testing.assert_close(render_kw["shell_start"], torch.where(hit, t_exit, render_kw["t_min"]))
+
+
+def test_shell_finer_than_the_resolved_cone_is_refused():
+    """shell_cone_angle 1/64 passes the config's check (cone_angle left to the data), but a forward-facing capture's
+    cone is 1/32: the model refuses it at setup, before any step, instead of dropping the shell silently."""
+    scene_box = SceneBox(aabb=torch.tensor([[-1.0] * 3, [1.0] * 3]))
+    metadata = {SCENE_BOUNDED_KEY: False, SCENE_SPREAD_KEY: 0.017}
+    with pytest.raises(ValueError, match="shell-cone-angle"):
+        PoroNerfactoModelConfig(shell_cone_angle=1 / 64).setup(scene_box=scene_box, num_train_data=4, metadata=metadata)
+    with pytest.raises(ValueError, match="shell-cone-angle"):
+        PoroNerfactoModelConfig(shell_cone_angle=math.inf)
+    model = PoroNerfactoModelConfig(shell_cone_angle=1 / 16).setup(scene_box=scene_box, num_train_data=4,
+                                                                   metadata=metadata)
+    assert model.cone_angle == 1 / 32 and model.shell_cone_angle == 1 / 16

@@ -147,6 +147,12 @@ def test_march_worked_example_shell():
     expected = torch.tensor([0.0, 0.1, 0.2, 0.3, 0.45, 0.675, 1.0125, 1.51875, 2.278125], dtype=F64)
     torch.testing.assert_close(t_s, expected[:-1], rtol=1e-15, atol=1e-16)
     torch.testing.assert_close(t_e, expected[1:], rtol=1e-15, atol=1e-16)
+    # A ray that starts in the shell (rendering: no jitter, shell_start = t_min) grows at once: 1, 1.5, 2.25, 3.375
+    # (midpoints 1.25, 1.875, 2.8125 below 3), with c = 0.01 inside (the lattice docstring's example).
+    t_s, t_e, _ = march_rays(o, d, torch.tensor([1.0], dtype=F64), torch.tensor([3.0], dtype=F64), 0.1,
+                             cone_angle=0.01, shell_start=torch.tensor([1.0], dtype=F64), shell_cone_angle=0.5)
+    torch.testing.assert_close(t_s, torch.tensor([1.0, 1.5, 2.25], dtype=F64), rtol=1e-15, atol=0)
+    torch.testing.assert_close(t_e, torch.tensor([1.5, 2.25, 3.375], dtype=F64), rtol=1e-15, atol=0)
     # The same ray with the shell past its end is the uniform lattice: 20 steps of 0.1.
     t_s, _, _ = march_rays(o, d, torch.tensor([0.0], dtype=F64), torch.tensor([2.0], dtype=F64), 0.1,
                            shell_start=torch.tensor([5.0], dtype=F64), shell_cone_angle=0.5)
@@ -269,7 +275,9 @@ def test_shell_march_matches_reference_random_rays(levels, res, cone_angle, shel
     shell = t_min + torch.rand(60, generator=gen, dtype=F64) * (t_max - t_min)
     shell[:6] = t_min[:6] - 1.0
     shell[6:12] = t_max[6:12] + 1.0
+    shell[12:18] = t_min[12:18]  # rendering's rays that miss the cube: the shell starts at t_0 itself (no jitter)
     jitter = torch.rand(60, generator=gen, dtype=F64)
+    jitter[12:18] = 0.0
     kw = dict(grid=grid, jitter=jitter, cone_angle=cone_angle, shell_start=shell, shell_cone_angle=shell_cone_angle)
     fast = march_rays(rays_o, rays_d, t_min, t_max, 0.03, **kw)
     ref = reference_march_rays(rays_o, rays_d, t_min, t_max, 0.03, **kw)
@@ -527,9 +535,11 @@ def test_infinite_far_is_clipped_by_the_grid_and_rejected_without_one():
         (dict(block_steps=0), ValueError),
         (dict(shell_cone_angle=0.05), ValueError),  # no shell_start
         (dict(shell_cone_angle=0.05, shell_start=torch.zeros(3)), ValueError),
+        (dict(shell_cone_angle=0.05, shell_start=torch.zeros(2, dtype=F64)), ValueError),
         (dict(shell_cone_angle=0.05, shell_start=torch.tensor([0.5, math.nan])), ValueError),
         (dict(shell_cone_angle=0.01, cone_angle=0.05, shell_start=torch.zeros(2)), ValueError),  # finer than inside
         (dict(shell_cone_angle=-1.0), ValueError),
+        (dict(shell_cone_angle=math.inf), ValueError),
     ],
 )
 def test_bad_arguments_raise(kwargs, error):
