@@ -49,10 +49,7 @@ class Lattice:
         if self.shell:
             self._init_shell(shell_start, shell_cone_angle)
         elif cone_angle > 0:
-            t_switch = delta0 / cone_angle
-            t0_64 = t0.to(torch.float64)
-            k_switch = torch.floor((t_switch - t0_64) / delta0) + 1
-            self.k_switch = torch.where(t0_64 > t_switch, 0.0, k_switch).clamp(max=2.0**62).long()
+            self.k_switch = self._first_past(delta0 / cone_angle).clamp(max=2.0**62).long()
             self.t_switch = t0 + self.k_switch.to(t0.dtype) * delta0
             self.log_growth = math.log1p(cone_angle)
 
@@ -61,13 +58,10 @@ class Lattice:
         delta0, c1, c2 = self.delta0, self.cone_angle, shell_cone_angle
         t0_64, shell_64 = self.t0.to(torch.float64), shell_start.to(torch.float64)
         # The loop's rule: step k is linear unless t_k > delta0 / c1, or t_k >= t_shell and t_k > delta0 / c2.
-        def first_past(t: float) -> Tensor:  # the first k with t0 + k delta0 > t
-            return torch.where(t0_64 > t, 0.0, torch.floor((t - t0_64) / delta0) + 1)
-
         reaches_shell = torch.ceil((shell_64 - t0_64) / delta0).clamp(min=0)  # the first k with t_k >= t_shell
-        k_a = torch.maximum(reaches_shell, first_past(delta0 / c2))
+        k_a = torch.maximum(reaches_shell, self._first_past(delta0 / c2))
         if c1 > 0:
-            k_a = torch.minimum(k_a, first_past(delta0 / c1))
+            k_a = torch.minimum(k_a, self._first_past(delta0 / c1))
         k_a = k_a.clamp(max=2.0**62)
         t_a = t0_64 + k_a * delta0
         self.log_growth = math.log1p(c1)
@@ -81,6 +75,11 @@ class Lattice:
         self.k_switch, self.t_switch = k_a.long(), t_a.to(dtype)
         self.k_outer = (k_a + n_b).clamp(max=2.0**62).long()
         self.t_outer = (t_a * torch.exp(n_b * self.log_growth)).to(dtype)
+
+    def _first_past(self, t: float) -> Tensor:
+        """Per ray, the first ``k`` with ``t_0 + k delta0 > t`` (float64): where linear steps end at ``t``."""
+        t0_64 = self.t0.to(torch.float64)
+        return torch.where(t0_64 > t, 0.0, torch.floor((t - t0_64) / self.delta0) + 1)
 
     def gather(self, ray: Int[Tensor, "m"]) -> Tuple[Tensor, ...]:
         """The lattice parameters of the rays ``ray``, for :meth:`at`."""
