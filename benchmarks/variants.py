@@ -174,6 +174,9 @@ STUDIES: Dict[str, Study] = {
             # of at step 5,000 (the method config's schedule, which a 300-600 s run meets a sixth to a third of the way)
             ("lr decay over 750 steps", (("optimizers.fields.scheduler.max_steps", 750),)),
             ("lr decay over 1,600 steps", (("optimizers.fields.scheduler.max_steps", 1600),)),
+            ("budget 32 samples per ray", ((M + "max_samples_per_ray", 32),)),  # 16-18: coarser, more steps
+            ("budget 24 samples per ray", ((M + "max_samples_per_ray", 24),)),
+            ("SH degree 2", ((M + "sh_degree", 2),)),  # less view dependence to paint single views with
         ),
         scenes=("dtu_scan65",),
         points="300",
