@@ -177,6 +177,7 @@ STUDIES: Dict[str, Study] = {
             ("budget 32 samples per ray", ((M + "max_samples_per_ray", 32),)),  # 16-18: coarser, more steps
             ("budget 24 samples per ray", ((M + "max_samples_per_ray", 24),)),
             ("SH degree 2", ((M + "sh_degree", 2),)),  # less view dependence to paint single views with
+            ("distortion loss 0.01", ((M + "distortion_loss_mult", 0.01),)),  # 5x the default for unbounded scenes
         ),
         scenes=("dtu_scan65",),
         points="300",
