@@ -80,7 +80,7 @@ class PoroNerfactoModel(Model):
         self.max_samples_per_ray = self._per_scene(cfg.max_samples_per_ray, 0, 48)
         self.eval_normals = self._per_scene(cfg.eval_normals, True, False)
         self.max_res = self._per_scene(cfg.max_res, 1024, 512)
-        self.distortion_loss_mult = self._per_scene(cfg.distortion_loss_mult, 0.0, 0.002)
+        self.distortion_loss_mult = self._per_scene(cfg.distortion_loss_mult, 0.0, 0.01)
         use_appearance = cfg.use_appearance_embedding
         camera_mode = cfg.camera_optimizer_mode
         if camera_mode == "auto":

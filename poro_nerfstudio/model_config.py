@@ -48,7 +48,7 @@ class PoroNerfactoModelConfig(ModelConfig):
     ``max_samples_per_ray``           0 (no budget)        48                    horns: 10 s per step without it
     ``eval_normals`` (exports)        on                   off                   render cost (docs/after_training.md)
     ``max_res`` (hash grid)           1024                 512                   dtu_scan65 +2.3 dB, horns +0.1 at 300 s
-    ``distortion_loss_mult``          0                    0.002 (nerfacto's)    dtu_scan65 +0.7/+1.7, horns +0.1 at 300 s
+    ``distortion_loss_mult``          0                    0.01 (nerfacto 0.002) same PSNR, fewer samples, faster renders
     ================================  ===================  ====================  ==========================================
 
     The training length follows the data too (``PoroTrainerConfig.train_epochs``).
@@ -201,10 +201,13 @@ class PoroNerfactoModelConfig(ModelConfig):
     """Drop the samples after a ray's transmittance falls below this (nerfacc's early-stop value). 0 disables it."""
     distortion_loss_mult: Optional[float] = None
     """Weight of mip-NeRF 360's distortion loss on the composited samples (:mod:`poro_nerfstudio.regularizers`),
-    which gathers each ray's weight into a short interval. 0: off. None: 0 for bounded scenes, 0.002 (nerfacto's)
-    for unbounded ones, where it raised test PSNR at 300 s in every paired run: dtu_scan65 +1.67 dB (seed 44) and
-    +0.7 dB (seed 42, ``max_res`` 1024), horns +0.14 dB (seed 44), with fewer evaluated samples per ray
-    (benchmarks/results/real_s44_*.md, real.md; docs/real_captures.md)."""
+    which gathers each ray's weight into a short interval. 0: off. None: 0 for bounded scenes, 0.01 (5x nerfacto's
+    0.002) for unbounded ones. Against off, 0.002 raised test PSNR at 300 s in every paired run (dtu_scan65 +1.67 dB
+    with seed 44, +0.7 dB with seed 42 and ``max_res`` 1024; horns +0.14 dB with seed 44); against 0.002, 0.01 gave
+    the same PSNR (dtu_scan65 22.48 vs 22.54 dB, horns 24.23 vs 24.22, seed 42), a higher SSIM, and fewer samples
+    per ray (13.3 vs 25.8; 7.8 vs 10.4), so more steps and faster renders (4.77 vs 6.91 s; 4.41 vs 4.92 s per
+    view) (benchmarks/results/real_reg_*.md, real_s44_*.md, real.md; docs/real_captures.md). Bounded scenes: not
+    measured."""
     # -- outputs after training
     eval_normals: Optional[bool] = None
     """Outside training, also output "normals" (the porosity logit's gradient at each ray's expected termination

@@ -170,7 +170,7 @@ def test_per_scene_defaults(bounded, spread):
     expected = (
         dict(background_color="white", min_weight=0.0, distortion_loss_mult=0.0, cone_angle=0.0, levels=1, shell=0.0)
         if bounded
-        else dict(background_color="random", min_weight=1e-3, distortion_loss_mult=0.002, cone_angle=cone, levels=4,
+        else dict(background_color="random", min_weight=1e-3, distortion_loss_mult=0.01, cone_angle=cone, levels=4,
                   shell=1 / 32 if cone < 1 / 32 else 0.0)  # 0: the shell's steps equal the cube's (no third phase)
     )
     assert model.max_samples_per_ray == (0 if bounded else 48)
