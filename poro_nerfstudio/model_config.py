@@ -197,7 +197,8 @@ class PoroNerfactoModelConfig(ModelConfig):
     coarser quadrature of the same ray. It binds while the occupancy grid is dense (an unbounded scene's first
     minutes: 360-665 steps per ray on horns, 10 s per step without it). 0 disables it. None: 48 for unbounded
     scenes (nerfacto's number of NeRF samples), 0 for bounded ones (their grid carves within seconds). On dtu_scan65
-    at 300 s (seed 42) 96 lost 1.7 dB, 32 and 24 were within a seed's noise of 48 (benchmarks/results/real_budget_*.md)."""
+    at 300 s (seed 42) 96 lost 1.7 dB, 32 and 24 were within a seed's noise of 48
+    (benchmarks/results/real_budget_*.md)."""
     early_stop_eps: float = 1e-4
     """Drop the samples after a ray's transmittance falls below this (nerfacc's early-stop value). 0 disables it."""
     distortion_loss_mult: Optional[float] = None
