@@ -283,7 +283,10 @@ class PoroNerfactoModel(Model):
         return {
             "rgb": rgb,
             "accumulation": compositing.accumulate_along_rays(weights, None, ray_indices=ray_indices, num_rays=num_rays),
-            "depth": compositing.expected_depth(weights, samples.t_mids, ray_indices=ray_indices, num_rays=num_rays),
+            # Clipped to the model's own [near, far], not to the batch's samples (nerfstudio's): an empty ray's depth
+            # is then the near plane whichever chunk of an image renders it.
+            "depth": compositing.expected_depth(weights, samples.t_mids, ray_indices=ray_indices, num_rays=num_rays,
+                                                near=self.near_plane, far=self.config.far_plane),
             "samples": {
                 "logits": logits,
                 "colour_logits": colour_logits,

@@ -350,3 +350,22 @@ def test_shell_finer_than_the_resolved_cone_is_refused():
     model = PoroNerfactoModelConfig(shell_cone_angle=1 / 16).setup(scene_box=scene_box, num_train_data=4,
                                                                    metadata=metadata)
     assert model.cone_angle == 1 / 32 and model.shell_cone_angle == 1 / 16
+
+
+def test_depth_does_not_depend_on_the_chunk_a_ray_is_rendered_in():
+    """ns-eval, ns-render and the viewer render an image in chunks of ``eval_num_rays_per_chunk`` rays. A ray's
+    depth must not depend on which rays share its chunk: clipping each chunk to its own nearest sample (nerfstudio's
+    ``DepthRenderer`` clips to the batch's) gave empty rays a per-chunk value, horizontal bands in the viewer's depth.
+    The ball fills the middle of the image only, so the rows of the lower half miss it and the upper rows hit it."""
+    model = make_model(BallField())
+    fill_grid(model)  # carve the empty space, so that rays that miss the ball have no sample at all
+    model.eval()
+    rays = camera_rays(24)
+    with torch.no_grad():
+        whole = model.get_outputs(rays)
+        top, bottom = rays[: 24 * 12], rays[24 * 12 :]
+        halves = torch.cat([model.get_outputs(top)["depth"], model.get_outputs(bottom)["depth"]])
+    empty = whole["samples_per_ray"].reshape(-1) == 0
+    assert empty.any() and (~empty).any(), "the test needs rays that miss the ball and rays that hit it"
+    torch.testing.assert_close(halves, whole["depth"], rtol=0, atol=1e-6)
+    assert torch.all(whole["depth"][empty] == model.near_plane), "a ray with no sample has the near plane's depth"
