@@ -6,6 +6,9 @@
 
     u(x, d) = \\mathrm{MLP}_c([h_{1:}, \\mathrm{SH}(d), e_{\\text{image}}]), \\qquad c = \\sigma(u)
 
+``enc(x)`` is the hash grid's features, each level's multiplied by a coarse-to-fine window while it is on
+(:func:`level_window`; ``set_active_levels``): the finer levels come in one by one over the first training steps.
+
 ``a`` is the porosity logit of ``docs/design.md`` §1 (``rho`` is the fraction of a reference step ``delta0`` that is
 occupied); it is not a density. With ``activation="density"`` the head is nerfacto's density instead, handed to the
 renderer as the porosity logit of the same ``tau`` (:mod:`poro_nerfstudio.activation`). ``u`` is the colour head's
@@ -32,6 +35,32 @@ from torch import Tensor, nn
 from poro_nerfstudio.activation import ACTIVATIONS, density_logit
 from poro_nerfstudio.encoding import HashGridEncoding
 from poro_nerfstudio.spherical_harmonics import spherical_harmonics
+
+
+def active_levels(step: int, start_levels: int, num_levels: int, anneal_steps: int) -> float:
+    """How many hash levels a coarse-to-fine schedule has switched on at training step ``step``: linear from
+    ``start_levels`` at step 0 to ``num_levels`` at ``anneal_steps`` (and after). ``anneal_steps`` 0: all of them."""
+    if anneal_steps <= 0:
+        return float(num_levels)
+    return start_levels + (num_levels - start_levels) * min(max(step, 0) / anneal_steps, 1.0)
+
+
+def level_window(active: float, num_levels: int, features_per_level: int) -> Optional[Float[Tensor, "features"]]:
+    """The coarse-to-fine window over the encoder's features (BARF's, linear; Lin et al. 2021):
+
+    .. math::
+
+        w_l = \operatorname{clip}(\alpha - l,\ 0,\ 1), \qquad l = 0, \dots, L - 1
+
+    for ``active`` = :math:`\alpha`, repeated over each level's ``features_per_level`` features (the encoder's
+    output is level-major). Levels below ``floor(alpha)`` pass, the next one is faded in, finer ones are zero, so the
+    MLP first fits the coarse levels and sees each finer one as a small perturbation. ``None`` when every weight is 1
+    (no multiply). Example: ``alpha = 2.5``, 4 levels, 1 feature: ``[1, 1, 0.5, 0]``.
+    """
+    weights = (active - torch.arange(num_levels, dtype=torch.float32)).clamp(0.0, 1.0)
+    if bool((weights == 1.0).all()):
+        return None
+    return weights.repeat_interleave(features_per_level)
 
 
 def make_mlp(in_dim: int, hidden_dim: int, num_hidden_layers: int, out_dim: int) -> nn.Sequential:
@@ -120,6 +149,7 @@ class PoroField(nn.Module):
             max_res=max_res,
         )
         self.mlp_base = make_mlp(self.encoding.get_out_dim(), hidden_dim, 1, 1 + geo_feat_dim)
+        self.level_weights: Optional[Tensor] = None  # the coarse-to-fine window; None: every level at weight 1
         self.appearance_embedding_dim = appearance_embedding_dim if num_images > 0 else 0
         self.embedding_appearance = (
             nn.Embedding(num_images, self.appearance_embedding_dim) if self.appearance_embedding_dim > 0 else None
@@ -127,6 +157,17 @@ class PoroField(nn.Module):
         self.mlp_head = make_mlp(
             geo_feat_dim + sh_degree**2 + self.appearance_embedding_dim, hidden_dim_color, num_layers_color, 3
         )
+
+    def set_active_levels(self, active: float) -> None:
+        """Weight the encoder's levels by :func:`level_window` (``active`` >= the number of levels: no window). Not
+        saved with the model: the model sets it from the training step (``update_to_step``), also when loading."""
+        window = level_window(active, self.encoding.num_levels, self.encoding.features_per_level)
+        self.level_weights = None if window is None else window.to(self.encoding.table.device)
+
+    def _encode(self, x: Tensor, position_grad: Optional[bool] = None) -> Tensor:
+        """The hash grid's features of normalised positions, times the coarse-to-fine window if one is set."""
+        features = self.encoding(x, position_grad=position_grad)
+        return features if self.level_weights is None else features * self.level_weights.to(features.dtype)
 
     def normalize_positions(self, positions: Float[Tensor, "*bs 3"]) -> Float[Tensor, "*bs 3"]:
         """World positions to the encoder's domain ``[0, 1]^3`` (clamped)."""
@@ -141,7 +182,7 @@ class PoroField(nn.Module):
         self, positions: Float[Tensor, "*bs 3"]
     ) -> tuple[Float[Tensor, "*bs"], Float[Tensor, "*bs geo_feat_dim"]]:
         """The porosity logit ``a`` and the geometry features for the colour head."""
-        h = self.mlp_base(self.encoding(self.normalize_positions(positions)))
+        h = self.mlp_base(self._encode(self.normalize_positions(positions)))
         return self._activate(h[..., 0]), h[..., 1:]
 
     def _activate(self, h0: Tensor) -> Tensor:
@@ -169,7 +210,7 @@ class PoroField(nn.Module):
         """
         with torch.enable_grad():
             x = positions.detach().requires_grad_(True)
-            h = self.mlp_base(self.encoding(self.normalize_positions(x), position_grad=True))
+            h = self.mlp_base(self._encode(self.normalize_positions(x), position_grad=True))
             (grad,) = torch.autograd.grad(self._activate(h[..., 0]).sum(), x)
         return grad.detach()
 

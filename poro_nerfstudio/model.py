@@ -32,7 +32,7 @@ from nerfstudio.utils import colormaps
 from poro_nerfstudio import compositing, diagnostics, host_memory, losses, regularizers
 from poro_nerfstudio.contraction import InfNormContraction
 from poro_nerfstudio.scene import SCENE_BOUNDED_KEY, SCENE_NEAR_KEY, SCENE_REGION_KEY, SCENE_SPREAD_KEY, SURROUND_SPREAD
-from poro_nerfstudio.field import PoroField, initial_logit
+from poro_nerfstudio.field import PoroField, active_levels, initial_logit
 from poro_nerfstudio.geometry import ray_aabb_intersect
 from poro_nerfstudio.marching import march_rays
 from poro_nerfstudio.model_config import PoroNerfactoModelConfig
@@ -81,6 +81,7 @@ class PoroNerfactoModel(Model):
         self.eval_normals = self._per_scene(cfg.eval_normals, True, False)
         self.max_res = self._per_scene(cfg.max_res, 1024, 512)
         self.distortion_loss_mult = self._per_scene(cfg.distortion_loss_mult, 0.0, 0.01)
+        self.hash_anneal_steps = self._per_scene(cfg.hash_anneal_steps, 0, 400)
         use_appearance = cfg.use_appearance_embedding
         camera_mode = cfg.camera_optimizer_mode
         if camera_mode == "auto":
@@ -113,6 +114,7 @@ class PoroNerfactoModel(Model):
         # The marcher's outer bound: the scene box, or the grid's outermost cascade (2^(levels-1) times the box).
         centre, half = (aabb[0] + aabb[1]) / 2, (aabb[1] - aabb[0]) / 2 * 2 ** (levels - 1)
         self.register_buffer("march_aabb", torch.cat([centre - half, centre + half]), persistent=False)
+        self.update_to_step(0)
         self._setup_metrics()
 
     def _field_region(self, metadata: dict, surround: bool) -> Tensor:
@@ -169,6 +171,14 @@ class PoroNerfactoModel(Model):
         self.camera_optimizer.get_param_groups(param_groups=param_groups)
         return param_groups
 
+    def update_to_step(self, step: int) -> None:
+        """State that follows the training step alone: the hash levels' coarse-to-fine window. nerfstudio calls this
+        when it loads a checkpoint (``ns-eval``, ``ns-render``, resuming), and the training callback before each step."""
+        cfg = self.config
+        self.field.set_active_levels(
+            active_levels(step, cfg.hash_anneal_start_levels, cfg.num_levels, self.hash_anneal_steps)
+        )
+
     def get_training_callbacks(self, training_callback_attributes: TrainingCallbackAttributes) -> List[TrainingCallback]:
         def update_occupancy_grid(step: int) -> None:
             if not self.config.skip_empty_space:
@@ -193,8 +203,13 @@ class PoroNerfactoModel(Model):
             TrainingCallback(
                 where_to_run=[TrainingCallbackLocation.BEFORE_TRAIN_ITERATION],
                 update_every_num_iters=1,
+                func=self.update_to_step,
+            ),
+            TrainingCallback(
+                where_to_run=[TrainingCallbackLocation.BEFORE_TRAIN_ITERATION],
+                update_every_num_iters=1,
                 func=update_occupancy_grid,
-            )
+            ),
         ]
 
     def background(self, num_rays: int, device: torch.device) -> Float[Tensor, "num_rays 3"]:

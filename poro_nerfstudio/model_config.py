@@ -49,6 +49,7 @@ class PoroNerfactoModelConfig(ModelConfig):
     ``eval_normals`` (exports)        on                   off                   render cost (docs/after_training.md)
     ``max_res`` (hash grid)           1024                 512                   dtu_scan65 +2.3 dB, horns +0.1 at 300 s
     ``distortion_loss_mult``          0                    0.01 (nerfacto 0.002) same PSNR, fewer samples, faster renders
+    ``hash_anneal_steps``             0                    400                   PLACEHOLDER
     ================================  ===================  ====================  ==========================================
 
     The training length follows the data too (``PoroTrainerConfig.train_epochs``).
@@ -126,6 +127,15 @@ class PoroNerfactoModelConfig(ModelConfig):
     """Finest grid resolution; None: per scene (the table above). Bounded 200-400 px scenes need no more than about
     2x the image size (1024). Unbounded: 512, which generalised better to the test views of both real captures at
     equal training time (``python -m benchmarks.variants real``, docs/real_captures.md)."""
+    hash_anneal_steps: Optional[int] = None
+    """Coarse-to-fine hash levels: the encoder's finer levels are faded in over this many training steps, from
+    ``hash_anneal_start_levels`` at step 0 to all of them (:func:`poro_nerfstudio.field.level_window`, BARF's
+    window), so that the field settles on coarse geometry that every view agrees on before it gets the capacity to
+    paint single views. 0: off. None: 0 for bounded scenes, 400 for unbounded ones (PLACEHOLDER). Follows the
+    training step, also when a checkpoint is loaded (the model's ``update_to_step``)."""
+    hash_anneal_start_levels: int = 4
+    """Levels switched on at step 0 when ``hash_anneal_steps`` > 0 (4 of 16: resolutions 16 to 32 at ``max_res``
+    512). 1 <= this <= ``num_levels``."""
     hidden_dim: int = 64
     """Width of the rho MLP's hidden layer. 64 and ``hidden_dim_color`` 64, measured against 32 and 32 at equal training
     time (``benchmarks/variants.py widths``): 32 is ahead at 2-5 minutes on lego_200, behind by 0.3-0.6 dB at 5-10
@@ -289,6 +299,16 @@ class PoroNerfactoModelConfig(ModelConfig):
             )
         if self.focus_margin is not None and not self.focus_margin > 0:
             raise ValueError(f"--pipeline.model.focus-margin must be > 0 (1: the focus cube itself), got {self.focus_margin}.")
+        if self.hash_anneal_steps is not None and not (isinstance(self.hash_anneal_steps, int) and self.hash_anneal_steps >= 0):
+            raise ValueError(
+                f"--pipeline.model.hash-anneal-steps must be an integer >= 0 (0: every hash level from the first "
+                f"step), got {self.hash_anneal_steps!r}."
+            )
+        if not 1 <= self.hash_anneal_start_levels <= self.num_levels:
+            raise ValueError(
+                f"--pipeline.model.hash-anneal-start-levels must be between 1 and --pipeline.model.num-levels "
+                f"({self.num_levels}), got {self.hash_anneal_start_levels}."
+            )
         if not self.normals_step >= 0:
             raise ValueError(f"--pipeline.model.normals-step must be >= 0 (0: the exact gradient), got {self.normals_step}.")
         shell, cone = self.shell_cone_angle, self.cone_angle

@@ -152,7 +152,7 @@ def test_skipping_matches_uniform_sampling_on_a_mostly_empty_scene(sharpness: fl
 def test_uniform_sampling_does_not_touch_the_grid():
     model = make_model(BallField(), skip_empty_space=False)
     before = {k: v.clone() for k, v in model.occupancy_grid.state_dict().items()}
-    callback = model.get_training_callbacks(None)[0]  # the attributes are not used by the grid callback
+    (callback,) = [c for c in model.get_training_callbacks(None) if c.func.__name__ == "update_occupancy_grid"]
     for step in range(40):
         callback.run_callback_at_location(step, callback.where_to_run[0])
     after = model.occupancy_grid.state_dict()
@@ -174,6 +174,8 @@ def test_per_scene_defaults(bounded, spread):
                   shell=1 / 32 if cone < 1 / 32 else 0.0)  # 0: the shell's steps equal the cube's (no third phase)
     )
     assert model.max_samples_per_ray == (0 if bounded else 48)
+    assert model.hash_anneal_steps == (0 if bounded else 400)
+    assert (model.field.level_weights is None) == bounded  # unbounded: the window of step 0 (4 of 16 levels)
     assert model.eval_normals == bounded  # export outputs: off where whole-image renders are the slow part
     assert model.field.encoding.max_res == (1024 if bounded else 512)
     got = dict(background_color=model.background_color, min_weight=model.min_weight,
