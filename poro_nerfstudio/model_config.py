@@ -49,7 +49,7 @@ class PoroNerfactoModelConfig(ModelConfig):
     ``eval_normals`` (exports)        on                   off                   render cost (docs/after_training.md)
     ``max_res`` (hash grid)           1024                 512                   dtu_scan65 +2.3 dB, horns +0.1 at 300 s
     ``distortion_loss_mult``          0                    0.01 (nerfacto 0.002) same PSNR, fewer samples, faster renders
-    ``hash_anneal_steps``             0                    400                   PLACEHOLDER
+    ``hash_anneal_steps``             0                    400 around, 0 facing  dtu_scan65 +0.5 dB (2 seeds), horns -0.35
     ================================  ===================  ====================  ==========================================
 
     The training length follows the data too (``PoroTrainerConfig.train_epochs``).
@@ -131,8 +131,11 @@ class PoroNerfactoModelConfig(ModelConfig):
     """Coarse-to-fine hash levels: the encoder's finer levels are faded in over this many training steps, from
     ``hash_anneal_start_levels`` at step 0 to all of them (:func:`poro_nerfstudio.field.level_window`, BARF's
     window), so that the field settles on coarse geometry that every view agrees on before it gets the capacity to
-    paint single views. 0: off. None: 0 for bounded scenes, 400 for unbounded ones (PLACEHOLDER). Follows the
-    training step, also when a checkpoint is loaded (the model's ``update_to_step``)."""
+    paint single views. 0: off. None: 400 for unbounded captures that go around their subject, 0 for forward-facing
+    ones and bounded scenes (the rule that sets ``cone_angle``). At 300 s (``python -m benchmarks.variants real``,
+    docs/real_captures.md): dtu_scan65 23.10 against 22.37 dB (seed 42) and 22.37 against 22.09 (seed 44); horns
+    23.69 against 24.04 (seed 42, equal steps), so facing captures keep every level from the start. Bounded scenes:
+    not measured. Follows the training step, also when a checkpoint is loaded (the model's ``update_to_step``)."""
     hash_anneal_start_levels: int = 4
     """Levels switched on at step 0 when ``hash_anneal_steps`` > 0 (4 of 16: resolutions 16 to 32 at ``max_res``
     512). 1 <= this <= ``num_levels``."""
