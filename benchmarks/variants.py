@@ -178,7 +178,7 @@ STUDIES: Dict[str, Study] = {
             ("budget 24 samples per ray", ((M + "max_samples_per_ray", 24),)),
             ("SH degree 2", ((M + "sh_degree", 2),)),  # less view dependence to paint single views with
             ("distortion loss 0.01", ((M + "distortion_loss_mult", 0.01),)),  # 5x the default for unbounded scenes
-            ("every hash level from step 0", ((M + "hash_anneal_steps", 0),)),  # 20-21: the coarse-to-fine window
+            ("hash levels faded in over 400 steps", ((M + "hash_anneal_steps", 400),)),  # 20-21: coarse-to-fine
             ("hash levels faded in over 1,000 steps", ((M + "hash_anneal_steps", 1000),)),
         ),
         scenes=("dtu_scan65",),

@@ -81,7 +81,6 @@ class PoroNerfactoModel(Model):
         self.eval_normals = self._per_scene(cfg.eval_normals, True, False)
         self.max_res = self._per_scene(cfg.max_res, 1024, 512)
         self.distortion_loss_mult = self._per_scene(cfg.distortion_loss_mult, 0.0, 0.01)
-        self.hash_anneal_steps = self._per_scene(cfg.hash_anneal_steps, 0, 400 if surround else 0)
         use_appearance = cfg.use_appearance_embedding
         camera_mode = cfg.camera_optimizer_mode
         if camera_mode == "auto":
@@ -176,7 +175,7 @@ class PoroNerfactoModel(Model):
         when it loads a checkpoint (``ns-eval``, ``ns-render``, resuming), and the training callback before each step."""
         cfg = self.config
         self.field.set_active_levels(
-            active_levels(step, cfg.hash_anneal_start_levels, cfg.num_levels, self.hash_anneal_steps)
+            active_levels(step, cfg.hash_anneal_start_levels, cfg.num_levels, cfg.hash_anneal_steps)
         )
 
     def get_training_callbacks(self, training_callback_attributes: TrainingCallbackAttributes) -> List[TrainingCallback]:

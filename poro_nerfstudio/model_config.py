@@ -49,7 +49,6 @@ class PoroNerfactoModelConfig(ModelConfig):
     ``eval_normals`` (exports)        on                   off                   render cost (docs/after_training.md)
     ``max_res`` (hash grid)           1024                 512                   dtu_scan65 +2.3 dB, horns +0.1 at 300 s
     ``distortion_loss_mult``          0                    0.01 (nerfacto 0.002) same PSNR, fewer samples, faster renders
-    ``hash_anneal_steps``             0                    400 around, 0 facing  dtu_scan65 +0.5 dB (2 seeds), horns -0.35
     ================================  ===================  ====================  ==========================================
 
     The training length follows the data too (``PoroTrainerConfig.train_epochs``).
@@ -127,15 +126,15 @@ class PoroNerfactoModelConfig(ModelConfig):
     """Finest grid resolution; None: per scene (the table above). Bounded 200-400 px scenes need no more than about
     2x the image size (1024). Unbounded: 512, which generalised better to the test views of both real captures at
     equal training time (``python -m benchmarks.variants real``, docs/real_captures.md)."""
-    hash_anneal_steps: Optional[int] = None
+    hash_anneal_steps: int = 0
     """Coarse-to-fine hash levels: the encoder's finer levels are faded in over this many training steps, from
     ``hash_anneal_start_levels`` at step 0 to all of them (:func:`poro_nerfstudio.field.level_window`, BARF's
     window), so that the field settles on coarse geometry that every view agrees on before it gets the capacity to
-    paint single views. 0: off. None: 400 for unbounded captures that go around their subject, 0 for forward-facing
-    ones and bounded scenes (the rule that sets ``cone_angle``). At 300 s (``python -m benchmarks.variants real``,
-    docs/real_captures.md): dtu_scan65 23.10 against 22.37 dB (seed 42) and 22.37 against 22.09 (seed 44); horns
-    23.69 against 24.04 (seed 42, equal steps), so facing captures keep every level from the start. Bounded scenes:
-    not measured. Follows the training step, also when a checkpoint is loaded (the model's ``update_to_step``)."""
+    paint single views. 0 (the default, every scene): off. Measured with 400 (docs/real_captures.md, tenth
+    session): dtu_scan65 at 300 s +0.73 and +0.28 dB on two seeds, at 600 s 23.48 against 23.20 dB but 14.0 against
+    10.1 samples per ray, SSIM 0.752 against 0.778 and 6.17 against 4.53 s per view (over the 5 s target); horns at
+    300 s -0.35 dB. Gains within a seed's noise, costs outside it: not a default. Follows the training step, also
+    when a checkpoint is loaded (the model's ``update_to_step``)."""
     hash_anneal_start_levels: int = 4
     """Levels switched on at step 0 when ``hash_anneal_steps`` > 0 (4 of 16: resolutions 16 to 32 at ``max_res``
     512). 1 <= this <= ``num_levels``."""
@@ -302,7 +301,7 @@ class PoroNerfactoModelConfig(ModelConfig):
             )
         if self.focus_margin is not None and not self.focus_margin > 0:
             raise ValueError(f"--pipeline.model.focus-margin must be > 0 (1: the focus cube itself), got {self.focus_margin}.")
-        if self.hash_anneal_steps is not None and not (isinstance(self.hash_anneal_steps, int) and self.hash_anneal_steps >= 0):
+        if not (isinstance(self.hash_anneal_steps, int) and self.hash_anneal_steps >= 0):
             raise ValueError(
                 f"--pipeline.model.hash-anneal-steps must be an integer >= 0 (0: every hash level from the first "
                 f"step), got {self.hash_anneal_steps!r}."

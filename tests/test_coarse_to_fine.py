@@ -75,10 +75,11 @@ def test_faded_level_is_scaled_and_masked_levels_learn_nothing():
 
 
 def test_model_sets_the_window_from_the_step_before_each_step_and_on_load():
-    """Captures around their subject anneal by default: the window of step 0 at setup, the training callback's step before each
+    """With ``hash_anneal_steps``, the window of step 0 at setup, the training callback's step before each
     iteration, and ``update_to_step`` (which nerfstudio's ``load_pipeline`` calls with the checkpoint's step)."""
     around = {SCENE_BOUNDED_KEY: False, SCENE_SPREAD_KEY: SURROUND_SPREAD}
-    model = PoroNerfactoModelConfig(num_levels=16).setup(scene_box=SceneBox(aabb=BOX), num_train_data=4, metadata=around)
+    model = PoroNerfactoModelConfig(hash_anneal_steps=400).setup(scene_box=SceneBox(aabb=BOX), num_train_data=4,
+                                                                 metadata=around)
     torch.testing.assert_close(model.field.level_weights, level_window(4.0, 16, 2))
     (callback,) = [c for c in model.get_training_callbacks(None) if c.func == model.update_to_step]
     callback.run_callback_at_location(200, callback.where_to_run[0])
@@ -87,8 +88,8 @@ def test_model_sets_the_window_from_the_step_before_each_step_and_on_load():
     assert model.field.level_weights is None
     model.update_to_step(100)  # a checkpoint saved mid-schedule is rendered with its own window
     torch.testing.assert_close(model.field.level_weights, level_window(7.0, 16, 2))
-    off = PoroNerfactoModelConfig(hash_anneal_steps=0).setup(scene_box=SceneBox(aabb=BOX), num_train_data=4, metadata=around)
-    assert off.field.level_weights is None
+    off = PoroNerfactoModelConfig().setup(scene_box=SceneBox(aabb=BOX), num_train_data=4, metadata=around)
+    assert off.field.level_weights is None  # the default: off
 
 
 @pytest.mark.parametrize("kwargs, fragment", [

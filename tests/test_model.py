@@ -174,9 +174,7 @@ def test_per_scene_defaults(bounded, spread):
                   shell=1 / 32 if cone < 1 / 32 else 0.0)  # 0: the shell's steps equal the cube's (no third phase)
     )
     assert model.max_samples_per_ray == (0 if bounded else 48)
-    around = not bounded and spread >= SURROUND_SPREAD
-    assert model.hash_anneal_steps == (400 if around else 0)
-    assert (model.field.level_weights is None) == (not around)  # around: the window of step 0 (4 of 16 levels)
+    assert model.field.level_weights is None  # coarse-to-fine hash levels: off for every scene by default
     assert model.eval_normals == bounded  # export outputs: off where whole-image renders are the slow part
     assert model.field.encoding.max_res == (1024 if bounded else 512)
     got = dict(background_color=model.background_color, min_weight=model.min_weight,
