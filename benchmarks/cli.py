@@ -25,7 +25,8 @@ DEFAULT_RESULTS_DIR = REPO / "benchmarks" / "results"
 
 BENCHMARK_POINTS_S = "60,120,300,600,1200,1800"  # the scoreboard's and the ablation's default points: shared runs
 QUICK_POINTS_S = (20.0, 40.0)  # quick mode: two tiny budgets, enough to see every stage run once per method
-QUICK_EVAL_VIEWS = {"poro-nerfacto-mse": 2, "poro-nerfacto-mle": 2, "nerfacto": 1, "nerfacto-tuned": 1}
+QUICK_EVAL_VIEWS = {"poro-nerfacto-mse": 2, "poro-nerfacto-mle": 2, "nerfacto": 1, "nerfacto-tuned": 1,
+                    "poro-plenoxels-mse": 2, "poro-plenoxels-mle": 2}  # fmt: skip
 """Quick-mode views per method: stock nerfacto renders a 100x100 view in about 20 s on a 2-core CPU (measured)."""
 
 

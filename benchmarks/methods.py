@@ -5,6 +5,8 @@ Methods (:data:`METHODS`):
 - ``poro-nerfacto-mse`` / ``poro-nerfacto-mle``: the installed ``poro-nerfacto`` entry point with
   ``pipeline.model.loss`` set to ``"mse"`` / ``"mle"``, and its own ``PoroBlenderDataParserConfig`` (a real capture:
   nerfstudio's ``NerfstudioDataParserConfig``).
+- ``poro-plenoxels-mse`` / ``poro-plenoxels-mle``: the installed ``poro-plenoxels`` entry point, set up the same way
+  (bounded scenes only: a real capture is refused).
 - ``nerfacto``: nerfstudio's ``method_configs["nerfacto"]`` with ``pipeline.model.implementation = "torch"``
   (tiny-cuda-nn needs CUDA), ``mixed_precision = False``, and its ``ParallelDataManagerConfig`` (which spawns worker
   processes) replaced by the single-process ``VanillaDataManagerConfig`` with the same ray counts (4096 train and
@@ -32,8 +34,10 @@ import torch
 
 from benchmarks.scenes import is_real_capture
 
-METHODS = ("poro-nerfacto-mse", "poro-nerfacto-mle", "nerfacto", "nerfacto-tuned")
+METHODS = ("poro-nerfacto-mse", "poro-nerfacto-mle", "nerfacto", "nerfacto-tuned", "poro-plenoxels-mse",
+           "poro-plenoxels-mle")  # fmt: skip
 PORO_METHODS = ("poro-nerfacto-mse", "poro-nerfacto-mle")
+PLENOXELS_METHODS = ("poro-plenoxels-mse", "poro-plenoxels-mle")
 NERFACTO_METHODS = ("nerfacto", "nerfacto-tuned")
 
 LPIPS_NOTE = "LPIPS stubbed for nerfacto: weights not downloadable offline"
@@ -87,7 +91,7 @@ def build_config(
 
     The returned config is a deep copy: nerfstudio's registered configs are never modified.
     """
-    if method in PORO_METHODS:
+    if method in PORO_METHODS or method in PLENOXELS_METHODS:
         config = _poro_config(method, Path(scene))
     elif method in NERFACTO_METHODS:
         config = _nerfacto_config(method, Path(scene))
@@ -116,12 +120,15 @@ def _poro_config(method: str, scene: Path):
 
     from poro_nerfstudio.data import PoroBlenderDataParserConfig
 
-    (ep,) = [e for e in entry_points(group="nerfstudio.method_configs") if e.name == "poro-nerfacto"]
+    name, loss = method.rsplit("-", 1)  # "poro-nerfacto" or "poro-plenoxels", and the loss
+    if name == "poro-plenoxels" and is_real_capture(scene):
+        raise ValueError(f"{method} is for bounded scenes (a voxel grid over the scene box); {scene} is a real capture.")
+    (ep,) = [e for e in entry_points(group="nerfstudio.method_configs") if e.name == name]
     config = copy.deepcopy(ep.load().config)
     config.pipeline.datamanager.dataparser = PoroBlenderDataParserConfig(
         data=scene, alpha_color="white", test_every=1  # protocol_scene already kept every 8th view
     ) if not is_real_capture(scene) else NerfstudioDataParserConfig(data=scene)
-    config.pipeline.model.loss = method.rsplit("-", 1)[1]
+    config.pipeline.model.loss = loss
     return config
 
 

@@ -81,14 +81,25 @@ class PoroNerfactoModel(Model):
         self.eval_normals = self._per_scene(cfg.eval_normals, True, False)
         self.max_res = self._per_scene(cfg.max_res, 1024, 512)
         self.distortion_loss_mult = self._per_scene(cfg.distortion_loss_mult, 0.0, 0.01)
-        use_appearance = cfg.use_appearance_embedding
         camera_mode = cfg.camera_optimizer_mode
         if camera_mode == "auto":
             camera_mode = "off"
         self.camera_optimizer = CameraOptimizerConfig(mode=camera_mode).setup(
             num_cameras=self.num_train_data, device="cpu"
         )
-        self.field = PoroField(
+        self.field = self._make_field(aabb, diagonal)
+        levels = self._per_scene(cfg.grid_levels, 1, 4)
+        self.occupancy_grid = OccupancyGrid(aabb=aabb.flatten(), resolution=cfg.grid_resolution, levels=levels)
+        # The marcher's outer bound: the scene box, or the grid's outermost cascade (2^(levels-1) times the box).
+        centre, half = (aabb[0] + aabb[1]) / 2, (aabb[1] - aabb[0]) / 2 * 2 ** (levels - 1)
+        self.register_buffer("march_aabb", torch.cat([centre - half, centre + half]), persistent=False)
+        self._setup_metrics()
+
+    def _make_field(self, aabb: Tensor, diagonal: float) -> PoroField:
+        """The field over the box ``aabb`` [2, 3] (``diagonal``: its length): the hash-grid :class:`PoroField`."""
+        cfg = self.config
+        use_appearance = cfg.use_appearance_embedding
+        return PoroField(
             aabb=aabb,
             num_levels=cfg.num_levels,
             features_per_level=cfg.features_per_level,
@@ -108,12 +119,6 @@ class PoroNerfactoModel(Model):
             delta0=self.delta0,
             average_init_density=cfg.average_init_density,
         )
-        levels = self._per_scene(cfg.grid_levels, 1, 4)
-        self.occupancy_grid = OccupancyGrid(aabb=aabb.flatten(), resolution=cfg.grid_resolution, levels=levels)
-        # The marcher's outer bound: the scene box, or the grid's outermost cascade (2^(levels-1) times the box).
-        centre, half = (aabb[0] + aabb[1]) / 2, (aabb[1] - aabb[0]) / 2 * 2 ** (levels - 1)
-        self.register_buffer("march_aabb", torch.cat([centre - half, centre + half]), persistent=False)
-        self._setup_metrics()
 
     def _field_region(self, metadata: dict, surround: bool) -> Tensor:
         """The field's box [2, 3]: the scene box, or for an unbounded scene with ``focus_region`` the cube the

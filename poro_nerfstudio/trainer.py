@@ -52,8 +52,11 @@ def first_nonfinite(loss_dict: dict, named_parameters) -> Optional[str]:
         if not torch.isfinite(value).all():
             return f"loss term '{name}' is {value.detach().flatten()[0].item()}"
     for name, param in named_parameters:
-        if param.grad is not None and not torch.isfinite(param.grad).all():
-            return f"gradient of '{name}' has {(~torch.isfinite(param.grad)).sum().item()} non-finite entries"
+        if param.grad is None:
+            continue
+        grad = param.grad._values() if param.grad.is_sparse else param.grad  # a voxel grid's sparse COO gradient
+        if not torch.isfinite(grad).all():
+            return f"gradient of '{name}' has {(~torch.isfinite(grad)).sum().item()} non-finite entries"
     return None
 
 

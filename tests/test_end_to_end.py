@@ -172,3 +172,71 @@ def test_unknown_background_is_a_clear_error():
 
     with pytest.raises(ValueError, match="background-color must be one of"):
         PoroNerfactoModelConfig(background_color="purple")  # type: ignore[arg-type]
+
+
+# -- poro-plenoxels --------------------------------------------------------------------------------------------------
+PLENOXELS_GROWN = 33  # the tiny run's grid: 17^3 vertices, grown to 33^3 at step 6 (exact: 32 = 2 * 16)
+
+
+def plenoxels_train_cmd(out: Path, iters: int, *extra: str) -> list[str]:
+    return [
+        str(BIN / "ns-train"), "poro-plenoxels",
+        "--output-dir", str(out), "--experiment-name", "mic", "--timestamp", "run",
+        "--max-num-iterations", str(iters), "--steps-per-save", "10",
+        "--pipeline.datamanager.train-num-rays-per-batch", str(RAYS),
+        "--pipeline.model.grid-resolutions", "17", str(PLENOXELS_GROWN), "--pipeline.model.grow-steps", "6",
+        "--pipeline.model.tv-vertices", "4096",
+        "--pipeline.model.grid-resolution", "32", "--pipeline.model.delta0", "0.04", "--vis", "tensorboard", *extra,
+    ]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def plenoxels_trained(tmp_path_factory) -> Path:
+    """One short ns-train poro-plenoxels run on the bundled scene, across one growth of the grid."""
+    out = tmp_path_factory.mktemp("e2e_plenoxels")
+    run(plenoxels_train_cmd(out, ITERS), cwd=out)
+    return out / "mic" / "poro-plenoxels" / "run"
+
+
+def test_plenoxels_entry_point_registers_method():
+    names = {ep.name: ep for ep in entry_points(group="nerfstudio.method_configs")}
+    spec = names["poro-plenoxels"].load()
+    assert spec.config.method_name == "poro-plenoxels"
+    assert type(spec.config.pipeline.model).__name__ == "PoroPlenoxelsModelConfig"
+
+
+def test_plenoxels_checkpoint_holds_the_grown_grid_and_its_moments(plenoxels_trained: Path):
+    (ckpt,) = sorted((plenoxels_trained / "nerfstudio_models").glob("step-*.ckpt"))
+    state = torch.load(ckpt, map_location="cpu", weights_only=True)
+    assert int(state["pipeline"]["_model.field.resolution"]) == PLENOXELS_GROWN
+    assert state["pipeline"]["_model.field.sh_grid"].shape == (PLENOXELS_GROWN**3, 27)
+    moments = state["optimizers"]["voxel_sh"]["state"][0]
+    assert moments["exp_avg"].shape == (PLENOXELS_GROWN**3, 27), "the optimiser's state must follow the growth"
+
+
+def test_plenoxels_eval_and_render_load_the_grown_grid(plenoxels_trained: Path):
+    # ns-eval and ns-render build a fresh model at the first resolution (17) and load the 33^3 checkpoint into it.
+    out = plenoxels_trained / "eval.json"
+    run([str(BIN / "ns-eval"), "--load-config", str(plenoxels_trained / "config.yml"), "--output-path", str(out)],
+        cwd=plenoxels_trained)  # fmt: skip
+    results = json.loads(out.read_text())["results"]
+    assert 5.0 < results["psnr"] < 60.0 and 0.0 <= results["ssim"] <= 1.0
+    renders = plenoxels_trained / "renders"
+    run(
+        [str(BIN / "ns-render"), "dataset", "--load-config", str(plenoxels_trained / "config.yml"), "--output-path",
+         str(renders), "--split", "test", "--rendered-output-names", "rgb", "depth"],
+        cwd=plenoxels_trained,
+    )  # fmt: skip
+    assert len(sorted(renders.glob("test/rgb/*"))) == 25 and len(sorted(renders.glob("test/depth/*"))) == 25
+
+
+def test_plenoxels_resume_past_the_growth_and_mle(plenoxels_trained: Path, tmp_path: Path):
+    # Resuming loads the grown grid and its optimiser state into a trainer set up at 17^3 and trains on; the MLE
+    # loss switch reaches the voxel model as it reaches poro-nerfacto's.
+    ckpt_dir = plenoxels_trained / "nerfstudio_models"
+    out = tmp_path / "resumed"
+    run(plenoxels_train_cmd(out, ITERS + 3, "--load-dir", str(ckpt_dir), "--pipeline.model.loss", "mle"), cwd=tmp_path)
+    (resumed,) = sorted((out / "mic" / "poro-plenoxels" / "run" / "nerfstudio_models").glob("step-*.ckpt"))
+    assert resumed.name == f"step-{ITERS + 2:09d}.ckpt"
+    state = torch.load(resumed, map_location="cpu", weights_only=True)
+    assert int(state["pipeline"]["_model.field.resolution"]) == PLENOXELS_GROWN
