@@ -39,12 +39,12 @@ poro_plenoxels = MethodSpecification(
         ),
         optimizers={
             "voxel_logits": {
-                "optimizer": RowSparseAdamOptimizerConfig(lr=1e-1, eps=1e-15),
-                "scheduler": ExponentialDecaySchedulerConfig(lr_final=1e-2, max_steps=5000),
+                "optimizer": RowSparseAdamOptimizerConfig(lr=0.3, eps=1e-15),  # lego_200, 60 s: 24.8 dB against 0.1's 22.9
+                "scheduler": ExponentialDecaySchedulerConfig(lr_final=0.03, max_steps=5000),
             },
             "voxel_sh": {
-                "optimizer": RowSparseAdamOptimizerConfig(lr=1e-1, eps=1e-15),
-                "scheduler": ExponentialDecaySchedulerConfig(lr_final=1e-2, max_steps=5000),
+                "optimizer": RowSparseAdamOptimizerConfig(lr=0.3, eps=1e-15),  # lego_200, 60 s: 24.8 dB against 0.1's 22.9
+                "scheduler": ExponentialDecaySchedulerConfig(lr_final=0.03, max_steps=5000),
             },
             "camera_opt": {
                 "optimizer": AdamOptimizerConfig(lr=1e-3, eps=1e-15),

@@ -44,18 +44,20 @@ class PoroPlenoxelsModelConfig(PoroNerfactoModelConfig):
     """
 
     _target: Type = field(default_factory=_model_class)
-    sh_degree: int = 3
-    """Spherical-harmonic bands of the colour: 3 is Plenoxels' degree 2 (9 coefficients per colour channel)."""
+    sh_degree: int = 2
+    """Spherical-harmonic bands of the colour: 2 is Plenoxels' degree 1 (4 coefficients per colour channel; 12 grid
+    channels against 27 for Plenoxels' degree 2, ``sh_degree`` 3). Chosen for speed on a CPU (docs/design.md)."""
     grid_resolutions: Tuple[int, ...] = (65, 129, 257)
     """Vertices per axis of the voxel grid, coarse to fine (each > the previous one, >= 2). Each ``R - 1`` a multiple
     of the previous one's keeps growth exact."""
-    grow_steps: Tuple[int, ...] = (500, 1500)
-    """Steps at which the grid grows to the next of ``grid_resolutions`` (one fewer than them, increasing)."""
+    grow_steps: Tuple[int, ...] = (150, 400)
+    """Steps at which the grid grows to the next of ``grid_resolutions`` (one fewer than them, increasing). Sized for
+    a 10-minute CPU run on lego_200 (about 1,500 steps; docs/design.md)."""
     tv_logit_mult: float = 1e-4
     """Weight of the total variation of the logit grid (:mod:`poro_nerfstudio.total_variation`); 0: none."""
     tv_sh_mult: float = 1e-4
     """Weight of the total variation of the SH grid (summed over its channels); 0: none."""
-    tv_vertices: int = 1 << 16
+    tv_vertices: int = 1 << 14
     """Vertices drawn at random per step for each total-variation term (Plenoxels: a fraction of the grid)."""
 
     def __post_init__(self) -> None:

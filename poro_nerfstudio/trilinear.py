@@ -100,7 +100,7 @@ def _resample_axis(values: Tensor, dim: int, new_size: int) -> Tensor:
     shape = [1] * values.dim()
     shape[dim] = new_size
     frac = frac.reshape(shape)
-    return values.index_select(dim, lower) * (1 - frac) + values.index_select(dim, lower + 1) * frac
+    return torch.lerp(values.index_select(dim, lower), values.index_select(dim, lower + 1), frac)
 
 
 def resample_grid(

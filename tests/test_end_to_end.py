@@ -175,7 +175,7 @@ def test_unknown_background_is_a_clear_error():
 
 
 # -- poro-plenoxels --------------------------------------------------------------------------------------------------
-PLENOXELS_GROWN = 33  # the tiny run's grid: 17^3 vertices, grown to 33^3 at step 6 (exact: 32 = 2 * 16)
+PLENOXELS_GROWN = 33  # the tiny run's grid: 17^3 vertices, grown to 33^3 at step 6 (exact: 32 = 2 * 16); 12 SH channels
 
 
 def plenoxels_train_cmd(out: Path, iters: int, *extra: str) -> list[str]:
@@ -209,9 +209,9 @@ def test_plenoxels_checkpoint_holds_the_grown_grid_and_its_moments(plenoxels_tra
     (ckpt,) = sorted((plenoxels_trained / "nerfstudio_models").glob("step-*.ckpt"))
     state = torch.load(ckpt, map_location="cpu", weights_only=True)
     assert int(state["pipeline"]["_model.field.resolution"]) == PLENOXELS_GROWN
-    assert state["pipeline"]["_model.field.sh_grid"].shape == (PLENOXELS_GROWN**3, 27)
+    assert state["pipeline"]["_model.field.sh_grid"].shape == (PLENOXELS_GROWN**3, 12)
     moments = state["optimizers"]["voxel_sh"]["state"][0]
-    assert moments["exp_avg"].shape == (PLENOXELS_GROWN**3, 27), "the optimiser's state must follow the growth"
+    assert moments["exp_avg"].shape == (PLENOXELS_GROWN**3, 12), "the optimiser's state must follow the growth"
 
 
 def test_plenoxels_eval_and_render_load_the_grown_grid(plenoxels_trained: Path):
