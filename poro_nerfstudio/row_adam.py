@@ -1,10 +1,10 @@
 r"""Adam on the rows a sparse gradient touches, with a per-row step count: the voxel grid's optimiser.
 
-A voxel grid has ``R^3`` rows (up to 17 M at ``R = 257``), and a training step touches a few hundred thousand of
-them. Dense Adam reads and writes every row at every step (a 257^3 grid of 28 channels: 5.6 GB of parameters and
-moments per step), and ``torch.optim.SparseAdam`` coalesces the gradient with a sort of its values (0.47 s per
-step for 800 k gathered rows of 27 channels, against 0.16 s here, on the 2-core development VM). For each parameter
-with a sparse COO gradient ([rows, C], as :func:`poro_nerfstudio.trilinear.trilinear` gives), :class:`RowSparseAdam`
+A voxel grid has ``R^3`` rows (17 M at ``R = 257``), and a training step touches a few hundred thousand of them.
+Dense Adam reads and writes every row at every step (a 257^3 grid of 13 channels: 2.6 GB of parameters and moments),
+and ``torch.optim.SparseAdam`` coalesces the gradient by sorting it with its values, about 3x slower than the
+``unique`` and ``index_add_`` here (docs/design.md §6). For each parameter with a sparse COO gradient ([rows, C], as
+:func:`poro_nerfstudio.trilinear.trilinear` gives), :class:`RowSparseAdam`
 
 1. sums the gradient's duplicate rows (``torch.unique`` and ``index_add_``; nothing to do when coalesced),
 2. applies Adam to those rows only, each row with its own step count :math:`t_r` (how often it was touched):

@@ -28,8 +28,8 @@ resizes the grids to the checkpoint's (``resolution`` is a buffer in the state d
 Where it breaks: bounded scenes only (no contraction: positions are clamped onto the box, so the field is constant
 outside it). Gradients with respect to the grids are sparse COO tensors (an optimiser for them:
 :class:`poro_nerfstudio.row_adam.RowSparseAdam`). The interpolant is piecewise trilinear, so its position gradient
-jumps across cell faces. Memory: ``4 (1 + 3 K) R^3`` bytes, 1.9 GB at ``R = 257``, ``K = 9``, plus twice that for
-Adam's moments.
+jumps across cell faces. Memory: ``4 (1 + 3 K) R^3`` bytes (0.87 GB at ``R = 257``, ``K = 4``; 1.9 GB at
+``K = 9``), plus twice that for Adam's moments and ``8 R^3`` for its step counts.
 """
 
 from __future__ import annotations

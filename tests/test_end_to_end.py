@@ -36,16 +36,20 @@ def flat(text: str) -> str:
     return " ".join(re.sub(r"[\u2500-\u257f]", " ", text).split())
 
 
-def train_cmd(out: Path, iters: int, *extra: str) -> list[str]:
+def method_train_cmd(method: str, out: Path, iters: int, *extra: str) -> list[str]:
+    """ns-train ``method`` on the bundled scene into ``out/mic/<method>/run``, small and quick."""
     return [
-        str(BIN / "ns-train"), "poro-nerfacto",
+        str(BIN / "ns-train"), method,
         "--output-dir", str(out), "--experiment-name", "mic", "--timestamp", "run",
         "--max-num-iterations", str(iters), "--steps-per-save", "10",
         "--pipeline.datamanager.train-num-rays-per-batch", str(RAYS),
         # A coarse lattice and a small grid keep ns-eval/ns-render of 25 views quick: this tests wiring, not quality.
-        "--pipeline.model.grid-resolution", "32", "--pipeline.model.delta0", "0.04",
-        "--pipeline.model.num-levels", "8", "--vis", "tensorboard", *extra,
+        "--pipeline.model.grid-resolution", "32", "--pipeline.model.delta0", "0.04", "--vis", "tensorboard", *extra,
     ]  # fmt: skip
+
+
+def train_cmd(out: Path, iters: int, *extra: str) -> list[str]:
+    return method_train_cmd("poro-nerfacto", out, iters, "--pipeline.model.num-levels", "8", *extra)
 
 
 @pytest.fixture(scope="module")
@@ -179,15 +183,9 @@ PLENOXELS_GROWN = 33  # the tiny run's grid: 17^3 vertices, grown to 33^3 at ste
 
 
 def plenoxels_train_cmd(out: Path, iters: int, *extra: str) -> list[str]:
-    return [
-        str(BIN / "ns-train"), "poro-plenoxels",
-        "--output-dir", str(out), "--experiment-name", "mic", "--timestamp", "run",
-        "--max-num-iterations", str(iters), "--steps-per-save", "10",
-        "--pipeline.datamanager.train-num-rays-per-batch", str(RAYS),
-        "--pipeline.model.grid-resolutions", "17", str(PLENOXELS_GROWN), "--pipeline.model.grow-steps", "6",
-        "--pipeline.model.tv-vertices", "4096",
-        "--pipeline.model.grid-resolution", "32", "--pipeline.model.delta0", "0.04", "--vis", "tensorboard", *extra,
-    ]  # fmt: skip
+    grids = ("--pipeline.model.grid-resolutions", "17", str(PLENOXELS_GROWN), "--pipeline.model.grow-steps", "6",
+             "--pipeline.model.tv-vertices", "4096")  # fmt: skip
+    return method_train_cmd("poro-plenoxels", out, iters, *grids, *extra)
 
 
 @pytest.fixture(scope="module")

@@ -33,6 +33,10 @@ LIGHT_MODULES = (
     "mesh_silhouette",
     "stop_probability",
     "diagnostics",
+    "trilinear",
+    "total_variation",
+    "row_adam",
+    "voxel_field",
 )
 
 
