@@ -35,8 +35,8 @@ class PoroPlenoxelsModelConfig(PoroNerfactoModelConfig):
 
     Everything of :class:`~poro_nerfstudio.model_config.PoroNerfactoModelConfig` applies (marching, occupancy grid,
     sample selection, backgrounds, losses) except its hash-grid and MLP options (``num_levels`` ...
-    ``hidden_dim_color``, ``field_activation``, appearance codes), which this field does not have. Bounded scenes
-    only (Blender's): a real capture is refused at setup (use poro-nerfacto).
+    ``hidden_dim_color``, ``field_activation``, appearance codes, ``hash_anneal_*``), which this field does not have.
+    Bounded scenes only (Blender's): a real capture is refused at setup (use poro-nerfacto).
 
     Coarse to fine: the grid starts at ``grid_resolutions[0]`` vertices per axis and is resampled to the next
     resolution at each step of ``grow_steps`` (:meth:`poro_nerfstudio.voxel_field.VoxelField.grow`; exact when each
@@ -63,7 +63,8 @@ class PoroPlenoxelsModelConfig(PoroNerfactoModelConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         res = tuple(self.grid_resolutions)
-        if not res or any(isinstance(r, bool) or not isinstance(r, int) or r < 2 for r in res) or list(res) != sorted(set(res)):
+        bad = any(isinstance(r, bool) or not isinstance(r, int) or r < 2 for r in res)
+        if not res or bad or list(res) != sorted(set(res)):
             raise ValueError(
                 f"--pipeline.model.grid-resolutions must be increasing ints >= 2 (vertices per axis), got {res}; "
                 "e.g. 65 129 257."

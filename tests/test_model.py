@@ -152,7 +152,7 @@ def test_skipping_matches_uniform_sampling_on_a_mostly_empty_scene(sharpness: fl
 def test_uniform_sampling_does_not_touch_the_grid():
     model = make_model(BallField(), skip_empty_space=False)
     before = {k: v.clone() for k, v in model.occupancy_grid.state_dict().items()}
-    callback = model.get_training_callbacks(None)[0]  # the attributes are not used by the grid callback
+    (callback,) = [c for c in model.get_training_callbacks(None) if c.func.__name__ == "update_occupancy_grid"]
     for step in range(40):
         callback.run_callback_at_location(step, callback.where_to_run[0])
     after = model.occupancy_grid.state_dict()
@@ -174,6 +174,9 @@ def test_per_scene_defaults(bounded, spread):
                   shell=1 / 32 if cone < 1 / 32 else 0.0)  # 0: the shell's steps equal the cube's (no third phase)
     )
     assert model.max_samples_per_ray == (0 if bounded else 48)
+    around = not bounded and spread >= SURROUND_SPREAD
+    assert model.hash_anneal_steps == (400 if around else 0)
+    assert (model.field.level_weights is None) == (not around)  # around: the window of step 0 (4 of 16 levels)
     assert model.eval_normals == bounded  # export outputs: off where whole-image renders are the slow part
     assert model.field.encoding.max_res == (1024 if bounded else 512)
     got = dict(background_color=model.background_color, min_weight=model.min_weight,
@@ -350,3 +353,22 @@ def test_shell_finer_than_the_resolved_cone_is_refused():
     model = PoroNerfactoModelConfig(shell_cone_angle=1 / 16).setup(scene_box=scene_box, num_train_data=4,
                                                                    metadata=metadata)
     assert model.cone_angle == 1 / 32 and model.shell_cone_angle == 1 / 16
+
+
+def test_depth_does_not_depend_on_the_chunk_a_ray_is_rendered_in():
+    """ns-eval, ns-render and the viewer render an image in chunks of ``eval_num_rays_per_chunk`` rays. A ray's
+    depth must not depend on which rays share its chunk: clipping each chunk to its own nearest sample (nerfstudio's
+    ``DepthRenderer`` clips to the batch's) gave empty rays a per-chunk value, horizontal bands in the viewer's depth.
+    The ball fills the middle of the image only, so the rows of the lower half miss it and the upper rows hit it."""
+    model = make_model(BallField())
+    fill_grid(model)  # carve the empty space, so that rays that miss the ball have no sample at all
+    model.eval()
+    rays = camera_rays(24)
+    with torch.no_grad():
+        whole = model.get_outputs(rays)
+        top, bottom = rays[: 24 * 12], rays[24 * 12 :]
+        halves = torch.cat([model.get_outputs(top)["depth"], model.get_outputs(bottom)["depth"]])
+    empty = whole["samples_per_ray"].reshape(-1) == 0
+    assert empty.any() and (~empty).any(), "the test needs rays that miss the ball and rays that hit it"
+    torch.testing.assert_close(halves, whole["depth"], rtol=0, atol=1e-6)
+    assert torch.all(whole["depth"][empty] == model.near_plane), "a ray with no sample has the near plane's depth"
