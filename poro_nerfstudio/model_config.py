@@ -137,7 +137,7 @@ class PoroNerfactoModelConfig(ModelConfig):
     when a checkpoint is loaded (the model's ``update_to_step``)."""
     hash_anneal_start_levels: int = 4
     """Levels switched on at step 0 when ``hash_anneal_steps`` > 0 (4 of 16: resolutions 16 to 32 at ``max_res``
-    512). 1 <= this <= ``num_levels``."""
+    512). 1 <= this <= ``num_levels`` then; unused (and unchecked) when the window is off."""
     hidden_dim: int = 64
     """Width of the rho MLP's hidden layer. 64 and ``hidden_dim_color`` 64, measured against 32 and 32 at equal training
     time (``benchmarks/variants.py widths``): 32 is ahead at 2-5 minutes on lego_200, behind by 0.3-0.6 dB at 5-10
@@ -306,7 +306,7 @@ class PoroNerfactoModelConfig(ModelConfig):
                 f"--pipeline.model.hash-anneal-steps must be an integer >= 0 (0: every hash level from the first "
                 f"step), got {self.hash_anneal_steps!r}."
             )
-        if not 1 <= self.hash_anneal_start_levels <= self.num_levels:
+        if self.hash_anneal_steps > 0 and not 1 <= self.hash_anneal_start_levels <= self.num_levels:
             raise ValueError(
                 f"--pipeline.model.hash-anneal-start-levels must be between 1 and --pipeline.model.num-levels "
                 f"({self.num_levels}), got {self.hash_anneal_start_levels}."

@@ -94,9 +94,14 @@ def test_model_sets_the_window_from_the_step_before_each_step_and_on_load():
 
 @pytest.mark.parametrize("kwargs, fragment", [
     (dict(hash_anneal_steps=-1), "hash-anneal-steps"),
-    (dict(hash_anneal_start_levels=0), "hash-anneal-start-levels"),
-    (dict(hash_anneal_start_levels=17), "hash-anneal-start-levels"),
+    (dict(hash_anneal_steps=400, hash_anneal_start_levels=0), "hash-anneal-start-levels"),
+    (dict(hash_anneal_steps=400, hash_anneal_start_levels=17), "hash-anneal-start-levels"),
 ])
 def test_bad_schedules_are_refused(kwargs, fragment):
     with pytest.raises(ValueError, match=fragment):
         PoroNerfactoModelConfig(**kwargs)
+
+
+def test_start_levels_are_not_checked_while_the_window_is_off():
+    """A small grid (2 levels) with the window off must build: the start level (4) is unused then."""
+    PoroNerfactoModelConfig(num_levels=2)
