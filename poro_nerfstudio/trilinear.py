@@ -39,7 +39,8 @@ from jaxtyping import Float, Int
 from torch import Tensor
 
 
-def _check_resolution(resolution: int) -> None:
+def check_resolution(resolution: int) -> None:
+    """A vertex grid's resolution must be an int >= 2 (vertices per axis); anything else is a ValueError."""
     if isinstance(resolution, bool) or not isinstance(resolution, int) or resolution < 2:
         raise ValueError(f"resolution must be an int >= 2 (vertices per axis), got {resolution!r}")
 
@@ -49,7 +50,7 @@ def corner_indices_and_weights(
 ) -> Tuple[Int[Tensor, "n 8"], Float[Tensor, "n 8"]]:
     """The 8 corner rows of each point's cell and their trilinear weights (module docstring), corner ``b`` being
     ``dx + 2 dy + 4 dz``. ``x`` is clamped onto ``[0, 1]^3``; the weights are differentiable in ``x``."""
-    _check_resolution(resolution)
+    check_resolution(resolution)
     r = resolution
     u = x.clamp(0.0, 1.0) * (r - 1)
     lower = u.detach().floor().clamp(0, r - 2)
@@ -72,9 +73,20 @@ def trilinear(
     ``sparse``: the gradient with respect to ``values`` is a sparse COO tensor (one row per point and corner,
     uncoalesced) instead of a dense ``[R^3, C]`` one. The twin is :func:`reference_trilinear`.
     """
+    return interpolate_corners(values, *corner_indices_and_weights(x, resolution), resolution, sparse=sparse)
+
+
+def interpolate_corners(
+    values: Float[Tensor, "num_vertices channels"],
+    idx: Int[Tensor, "n 8"],
+    weights: Float[Tensor, "n 8"],
+    resolution: int,
+    sparse: bool = True,
+) -> Float[Tensor, "n channels"]:
+    """:func:`trilinear` from :func:`corner_indices_and_weights`' output for ``resolution``, so that several grids
+    of one resolution interpolated at the same points compute their corners once."""
     if values.shape[0] != resolution**3:
         raise ValueError(f"values must have resolution**3 = {resolution**3} rows, got {tuple(values.shape)}")
-    idx, weights = corner_indices_and_weights(x, resolution)
     corners = F.embedding(idx, values, sparse=sparse)  # [n, 8, C]
     return torch.bmm(weights.to(corners.dtype)[:, None, :], corners)[:, 0, :]
 
@@ -116,8 +128,8 @@ def resample_grid(
 
     Peak memory: the output plus the intermediate after two axes, ``R R'^2 C`` values.
     """
-    _check_resolution(resolution)
-    _check_resolution(new_resolution)
+    check_resolution(resolution)
+    check_resolution(new_resolution)
     r, c = resolution, values.shape[1]
     out = values.reshape(r, r, r, c)
     for dim in (2, 1, 0):  # x, y, z in the [z, y, x, C] view

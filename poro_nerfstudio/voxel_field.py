@@ -41,7 +41,9 @@ from jaxtyping import Float, Int
 from torch import Tensor, nn
 
 from poro_nerfstudio.spherical_harmonics import spherical_harmonics
-from poro_nerfstudio.trilinear import resample_grid, trilinear
+from poro_nerfstudio.trilinear import (
+    check_resolution, corner_indices_and_weights, interpolate_corners, resample_grid, trilinear,
+)
 
 
 class VoxelField(nn.Module):
@@ -56,8 +58,7 @@ class VoxelField(nn.Module):
 
     def __init__(self, aabb: Float[Tensor, "2 3"], resolution: int, sh_degree: int = 3, logit_init: float = 0.0) -> None:
         super().__init__()
-        if isinstance(resolution, bool) or not isinstance(resolution, int) or resolution < 2:
-            raise ValueError(f"resolution must be an int >= 2 (vertices per axis), got {resolution!r}")
+        check_resolution(resolution)
         self.register_buffer("aabb", aabb.detach().clone().float())
         self.register_buffer("resolution", torch.tensor(resolution, dtype=torch.int64))
         self.sh_degree = sh_degree
@@ -78,20 +79,25 @@ class VoxelField(nn.Module):
         """World positions to the grid's ``[0, 1]^3`` (clamped)."""
         return ((positions - self.aabb[0]) / (self.aabb[1] - self.aabb[0])).clamp(0.0, 1.0)
 
-    def _interpolate(self, grid: Tensor, positions: Tensor) -> Tensor:
+    def _interpolate(self, grids: tuple[Tensor, ...], positions: Tensor) -> tuple[Tensor, ...]:
+        """Each grid's interpolant at ``positions``; the corners and weights are computed once for all of them."""
         x = self.normalize_positions(positions).reshape(-1, 3)
-        out = trilinear(grid, x, self.grid_resolution)
-        return out.reshape(*positions.shape[:-1], grid.shape[1])
+        r = self.grid_resolution
+        idx, weights = corner_indices_and_weights(x, r)
+        return tuple(
+            interpolate_corners(grid, idx, weights, r).reshape(*positions.shape[:-1], grid.shape[1]) for grid in grids
+        )
 
     def logits_and_features(
         self, positions: Float[Tensor, "*bs 3"]
     ) -> tuple[Float[Tensor, "*bs"], Float[Tensor, "*bs sh_channels"]]:
         """The porosity logit ``a`` and the interpolated SH coefficients (the colour head's "geometry features")."""
-        return self.logits(positions), self._interpolate(self.sh_grid, positions)
+        logits, features = self._interpolate((self.logit_grid, self.sh_grid), positions)
+        return logits[..., 0], features
 
     def logits(self, positions: Float[Tensor, "*bs 3"]) -> Float[Tensor, "*bs"]:
         """The porosity logit ``a``, the trilinear interpolant of ``logit_grid``."""
-        return self._interpolate(self.logit_grid, positions)[..., 0]
+        return self._interpolate((self.logit_grid,), positions)[0][..., 0]
 
     def rho(self, positions: Float[Tensor, "*bs 3"]) -> Float[Tensor, "*bs"]:
         """``rho = sigmoid(a)``: the occupied fraction of a reference step, in [0, 1]. The occupancy grid reads it."""
