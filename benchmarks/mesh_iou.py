@@ -1,6 +1,7 @@
 """Geometry, measured: the level-set mesh's silhouette IoU on the protocol's test views, beside the renderer's.
 
-For one trained poro-nerfacto run of a Blender scene, on each of the 25 protocol views (r_0, r_8, ..., r_192):
+For one trained poro-nerfacto or poro-plenoxels run (``--method``) of a Blender scene, on each of the 25 protocol
+views (r_0, r_8, ..., r_192):
 
 ==================  =====================================================================================  ======
 metric              definition                                                                             better
@@ -24,6 +25,8 @@ Usage (``--scene`` trains with ``ns-train`` first, into ``--runs-dir``, and reus
 
     flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.mesh_iou --scene bundled --steps 1000
     flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.mesh_iou --scene lego_200 --steps 1200
+    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.mesh_iou --scene lego_200 --steps 1200 \
+        --method poro-plenoxels --name lego_200_plenoxels
     flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.mesh_iou --load-config outputs/.../config.yml
 
 Writes ``--out-dir``/``mesh_iou_<name>.md`` (the header facts, the summary, the per-view table) and prints it.
@@ -54,23 +57,24 @@ BUNDLED = provenance.REPO / "poro_nerfstudio" / "scene_data" / "mic_100"  # its 
 SILHOUETTE_ALPHA = 0.5  # ground truth and render: a pixel is in the silhouette above this alpha / accumulation
 
 
-def train(scene: Path, steps: int, out: Path) -> Tuple[Path, str]:
-    """``ns-train poro-nerfacto`` on ``scene`` for ``steps`` (the method's defaults otherwise): its config.yml, and a
+def train(scene: Path, steps: int, out: Path, method: str = "poro-nerfacto") -> Tuple[Path, str]:
+    """``ns-train <method>`` on ``scene`` for ``steps`` (the method's defaults otherwise): its config.yml, and a
     note of the training's wall time. A run already trained there is reused, with the time it took then."""
-    run_dir = out / scene.name / "poro-nerfacto" / f"steps{steps}"
+    run_dir = out / scene.name / method / f"steps{steps}"
     timing = run_dir / "train_wall_s.txt"
     if (run_dir / "config.yml").is_file() and timing.is_file():
         return run_dir / "config.yml", f"trained for {steps} steps in {timing.read_text().strip()} s wall (with " \
             "start-up), by an earlier call of this command; reused"
     ns_train = Path(sys.executable).parent / "ns-train"
     t0 = time.perf_counter()
-    cmd = [str(ns_train), "poro-nerfacto", "--data", str(scene), "--output-dir", str(out), "--experiment-name",
+    cmd = [str(ns_train), method, "--data", str(scene), "--output-dir", str(out), "--experiment-name",
            scene.name, "--timestamp", f"steps{steps}", "--max-num-iterations", str(steps), "--steps-per-save",
            str(steps), "--vis", "tensorboard"]  # fmt: skip
     subprocess.run(cmd, check=True, env=dict(os.environ, PYTHONWARNINGS="ignore"))
     seconds = f"{time.perf_counter() - t0:.0f}"
     write_text(timing, seconds)
-    return run_dir / "config.yml", f"trained here for {steps} steps in {seconds} s wall (with start-up)"
+    return run_dir / "config.yml", f"ns-train {method}, trained here for {steps} steps in {seconds} s wall (with " \
+        "start-up)"
 
 
 def protocol_indices(dataset: Any) -> List[int]:
@@ -164,6 +168,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                                         "--data-root (e.g. lego_200): trained with ns-train first")  # fmt: skip
     source.add_argument("--load-config", type=Path, help="an existing run's config.yml to score")
     parser.add_argument("--steps", type=int, default=1000, help="training iterations with --scene")
+    parser.add_argument("--method", choices=("poro-nerfacto", "poro-plenoxels"), default="poro-nerfacto",
+                        help="the method --scene trains")  # fmt: skip
     parser.add_argument("--resolution", type=int, default=256, help="marching-cubes grid vertices per axis")
     parser.add_argument("--levels", type=float, nargs="+", default=[0.5, 0.2, 0.1], help="the surfaces' porosity")
     parser.add_argument("--data-root", type=Path, default=DEFAULT_DATA_ROOT)
@@ -180,7 +186,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         else:
             folder = resolve_scene(args.scene, args.data_root)
             scene, folder = folder.name, protocol_scene(folder, args.runs_dir / "scenes")
-        config, note = train(folder, args.steps, args.runs_dir)
+        config, note = train(folder, args.steps, args.runs_dir, args.method)
         extra_note = f"; {note}"
         name = args.name or folder.name.split("_every")[0]
     else:

@@ -29,6 +29,10 @@ against nerfacto's density (``field_activation``), at three learning rates of th
 the decay's final rate a tenth of each), on lego_200 and horns; one seed per invocation (``--seed``), three seeds
 for the study.
 
+``mle_schedule`` (issue #15), at equal training time on lego_200 to 600 s: MSE, MLE, MLE with the composite's MSE
+beside it as an anchor (``mle_mse_mult`` 100 and 1000), and MSE for the first 1,000 steps then MLE
+(``mle_start_step``); weight entropy in the quality table (docs/mle_schedule.md).
+
 ``widths``, at equal training time on lego_200 and mic_200 to 600 s: the field study's best change (MLP widths 32)
 against 64, both pinned by overrides so that the study does not change meaning when a default does.
 
@@ -153,6 +157,22 @@ STUDIES: Dict[str, Study] = {
         question="Does the porosity activation itself (nothing else changed) train faster or more stably than "
         "nerfacto's density, across learning rates?",
     ),
+    "mle_schedule": Study(
+        variants=(
+            ("MSE", ()),
+            ("MLE", ((M + "loss", "mle"),)),
+            ("MLE + 100 MSE", ((M + "loss", "mle"), (M + "mle_mse_mult", 100.0))),
+            ("MLE + 1000 MSE", ((M + "loss", "mle"), (M + "mle_mse_mult", 1000.0))),
+            ("MSE to step 1,000, then MLE", ((M + "loss", "mle"), (M + "mle_start_step", 1000))),
+        ),
+        scenes=("lego_200",),
+        points="120,300,600",
+        unit="s",
+        rays_per_batch=None,
+        eval_views=25,  # the protocol's 25 views, as the MLE ablation and the scoreboard
+        question="Is there a training schedule under which the MLE loss reaches MSE's test PSNR (within 1 dB at "
+        "600 s) and keeps its lower weight entropy: MSE as an anchor beside MLE, or MSE first and MLE after?",
+    ),
     "real": Study(
         variants=(
             ("defaults", ()),
@@ -244,14 +264,15 @@ def quality_and_speed(rows: Sequence[Dict[str, Any]], labels: Sequence[str]) -> 
             base = ref.get(float(r["point"]))
             diff = r["psnr"] - base["psnr"] if base is not None and None not in (r["psnr"], base["psnr"]) else None
             quality.append([label, f"{float(r['point']):g}", int(r["step"]), fmt(r["train_time_s"], 1), fmt(r["psnr"]),
-                            fmt(diff), fmt(r["ssim"], 4), fmt(r["silhouette_error"], 4), fmt(r["floater_mass"], 4)])
+                            fmt(diff), fmt(r["ssim"], 4), fmt(r["silhouette_error"], 4), fmt(r["floater_mass"], 4),
+                            fmt(r.get("weight_entropy"), 3)])
             useful = (r["useful_samples_per_ray"] / r["samples_per_ray"]
                       if r.get("useful_samples_per_ray") is not None and r["samples_per_ray"] else None)
             speed.append([label, f"{float(r['point']):g}", fmt(r["train_rays_per_s"], 0),
                           fmt(r["render_s_per_view"], 2), fmt(r["marched_samples_per_ray"], 1),
                           fmt(r["samples_per_ray"], 1), fmt(r.get("useful_samples_per_ray"), 2), fmt(useful, 3)])
     q = markdown_table(["variant", "point", "step", "train s", "PSNR", "PSNR - first", "SSIM", "silhouette err",
-                        "floater mass"], quality)  # fmt: skip
+                        "floater mass", "weight entropy (nats)"], quality)  # fmt: skip
     s = markdown_table(["variant", "point", "train rays/s (since previous point)", "render s/view", "marched/ray",
                         "evaluated/ray", "useful/ray (w > 1e-4)", "useful fraction"], speed)  # fmt: skip
     return q, s

@@ -124,12 +124,13 @@ def vertex_colours(field, vertices: Float[Tensor, "n 3"], normals: Float[Tensor,
 
 def field_of(model) -> "torch.nn.Module":
     """The model's field, checked for what the export reads: ``rho``, ``logits_and_features``, ``colour_logits`` and
-    the ``aabb`` buffer (poro-nerfacto's :class:`~poro_nerfstudio.field.PoroField`)."""
+    the ``aabb`` buffer (poro-nerfacto's :class:`~poro_nerfstudio.field.PoroField`, poro-plenoxels'
+    :class:`~poro_nerfstudio.voxel_field.VoxelField`)."""
     field = getattr(model, "field", None)
     needs = ("rho", "logits_and_features", "colour_logits", "aabb")
     if field is None or not all(hasattr(field, name) for name in needs):
         raise TypeError(f"{type(model).__name__} has no porosity field with {', '.join(needs)}; the level-set mesh "
-                        "is for poro-nerfacto runs (pass a config.yml of one).")
+                        "is for poro-nerfacto and poro-plenoxels runs (pass a config.yml of one).")
     return field
 
 
@@ -147,7 +148,8 @@ def level_set_mesh(model, resolution: int = 256, level: float = 0.5, chunk: int 
 
 @dataclass
 class ExportLevelSet:
-    """Export the rho = level surface of a poro-nerfacto run as a coloured .ply mesh (marching cubes, CPU)."""
+    """Export the rho = level surface of a poro-nerfacto or poro-plenoxels run as a coloured .ply mesh (marching cubes,
+    CPU)."""
 
     load_config: Path
     """The run's config.yml (as for ns-export)."""

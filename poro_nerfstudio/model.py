@@ -176,12 +176,14 @@ class PoroNerfactoModel(Model):
         return param_groups
 
     def update_to_step(self, step: int) -> None:
-        """State that follows the training step alone: the hash levels' coarse-to-fine window. nerfstudio calls this
+        """State that follows the training step alone: the hash levels' coarse-to-fine window and the loss's schedule
+        (``mle_start_step``). nerfstudio calls this
         when it loads a checkpoint (``ns-eval``, ``ns-render``, resuming), and the training callback before each step."""
         cfg = self.config
         self.field.set_active_levels(
             active_levels(step, cfg.hash_anneal_start_levels, cfg.num_levels, cfg.hash_anneal_steps)
         )
+        self.step = step
 
     def get_training_callbacks(self, training_callback_attributes: TrainingCallbackAttributes) -> List[TrainingCallback]:
         def update_occupancy_grid(step: int) -> None:
@@ -350,15 +352,18 @@ class PoroNerfactoModel(Model):
         pred_rgb, gt_rgb = compositing.blend_background_for_loss_computation(
             outputs["rgb"], outputs["accumulation"], image, samples["background"], training=self.training
         )
-        if self.config.loss == "mse":
+        cfg = self.config
+        if cfg.loss == "mse" or self.step < cfg.mle_start_step:
             loss_dict = {"rgb_loss": losses.mse_loss(pred_rgb, gt_rgb)}
         else:
             per_ray = losses.mle_loss(
                 samples["logits"], samples["colour_logits"], gt_rgb, samples["background"], samples["ray_indices"],
                 samples["num_rays"], deltas=samples["deltas"], delta0=self.delta0,
-                temp=self.config.mle_temp, s=self.config.mle_s, eps=self.config.mle_eps,
+                temp=cfg.mle_temp, s=cfg.mle_s, eps=cfg.mle_eps,
             )
             loss_dict = {"mle_loss": per_ray.mean()}
+            if cfg.mle_mse_mult > 0:
+                loss_dict["rgb_loss"] = cfg.mle_mse_mult * losses.mse_loss(pred_rgb, gt_rgb)
         if self.training and self.distortion_loss_mult > 0:
             spacing = lambda t: regularizers.piecewise_spacing(t, self.near_plane, self.config.far_plane)  # noqa: E731
             per_ray = regularizers.distortion_loss_packed(

@@ -250,6 +250,14 @@ class PoroNerfactoModelConfig(ModelConfig):
     """MLE colour scale s (> 0) in logit units: the colour term is ||z - u||^2 / (2 s^2)."""
     mle_eps: float = 1e-3
     """MLE clamp (0 < eps < 0.5) that keeps logit(C_gt) finite on pure white or black pixels."""
+    mle_start_step: int = 0
+    """With ``loss`` "mle": train with the MSE loss before this step and with MLE from it on (a warm start; 0: MLE
+    from the first step). MLE from scratch starts slowly (lego_200: 13.9 dB at 60 s against MSE's 21.2,
+    benchmarks/results/ablation_mle.md); see docs/mle_schedule.md for the measured schedules."""
+    mle_mse_mult: float = 0.0
+    """With ``loss`` "mle": from ``mle_start_step`` on, the loss is ``MLE + mle_mse_mult * MSE`` (the MSE on the
+    composited colour as an anchor; 0: MLE alone). MSE is ~1e-3 where MLE is ~0.2 per ray on lego_200, so a
+    multiple of ~100 makes the two terms of the same size."""
 
     def __post_init__(self) -> None:
         if self.delta0 is not None and not self.delta0 > 0:
@@ -272,6 +280,15 @@ class PoroNerfactoModelConfig(ModelConfig):
             raise ValueError(f"--pipeline.model.mle-s must be > 0, got {self.mle_s}.")
         if not 0 < self.mle_eps < 0.5:
             raise ValueError(f"--pipeline.model.mle-eps must be in (0, 0.5), got {self.mle_eps}; try 1e-3.")
+        if not (isinstance(self.mle_start_step, int) and self.mle_start_step >= 0):
+            raise ValueError(f"--pipeline.model.mle-start-step must be an integer >= 0, got {self.mle_start_step!r}.")
+        if not self.mle_mse_mult >= 0:
+            raise ValueError(f"--pipeline.model.mle-mse-mult must be >= 0, got {self.mle_mse_mult}.")
+        if self.loss == "mse" and (self.mle_start_step > 0 or self.mle_mse_mult > 0):
+            raise ValueError(
+                "--pipeline.model.mle-start-step and --pipeline.model.mle-mse-mult shape the MLE loss's schedule, but "
+                "--pipeline.model.loss is 'mse'. Add --pipeline.model.loss mle, or drop them."
+            )
         if self.field_activation not in ("porosity", "density"):
             raise ValueError(
                 f"--pipeline.model.field-activation must be 'porosity' or 'density', got {self.field_activation!r}."

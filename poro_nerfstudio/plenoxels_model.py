@@ -58,8 +58,10 @@ class PoroPlenoxelsModel(PoroNerfactoModel):
         return self.config.grid_resolutions[passed]
 
     def update_to_step(self, step: int) -> None:
-        """Nothing follows the step alone here: the hash grid's level window (poro-nerfacto's) does not exist, and
-        the grid's resolution comes with a checkpoint or from the growth callback, which needs the optimisers."""
+        """Only the loss's schedule (``mle_start_step``) follows the step alone here: the hash grid's level window
+        (poro-nerfacto's) does not exist, and the grid's resolution comes with a checkpoint or from the growth
+        callback, which needs the optimisers."""
+        self.step = step
 
     def get_param_groups(self) -> Dict[str, List[Parameter]]:
         param_groups = {name: [grid] for name, grid in zip(GROUPS, self.field.grids())}

@@ -1,7 +1,7 @@
 """Tier 4, wiring after training: ns-export (pointcloud, poisson, tsdf), ns-render's camera-path modes (spiral,
 interpolate, camera-path from this package's path writer), raw float outputs and the level-set mesh command
-(poro_nerfstudio.level_set), on one short poro-nerfacto run of the bundled scene. docs/after_training.md has the same
-commands on the README's full run, with their numbers.
+(poro_nerfstudio.level_set), on one short poro-nerfacto run of the bundled scene, and the level-set mesh on one short
+poro-plenoxels run. docs/after_training.md has the same commands on the README's full run, with their numbers.
 
 The run is long enough (ITERS steps) for the mic to be opaque where it is, so the exports have a surface to find;
 each test names the failure it guards against.
@@ -199,3 +199,44 @@ def test_level_set_command_refuses_a_bad_level(trained: Path):
     proc = subprocess.run([str(BIN / "python"), "-m", "poro_nerfstudio.level_set", "--load-config", str(trained),
                            "--level", "1.5"], capture_output=True, text=True, cwd=trained.parent)  # fmt: skip
     assert proc.returncode != 0 and "level must be in (0, 1)" in proc.stderr
+
+
+@pytest.fixture(scope="module")
+def plenoxels_trained(tmp_path_factory) -> Path:
+    """One ns-train poro-plenoxels run on the bundled scene, long enough for an opaque mic; returns its config.yml."""
+    out = tmp_path_factory.mktemp("after_plenoxels")
+    run(
+        [str(BIN / "ns-train"), "poro-plenoxels", "--output-dir", str(out), "--experiment-name", "mic",
+         "--timestamp", "run", "--max-num-iterations", str(ITERS), "--steps-per-save", str(ITERS),
+         "--pipeline.model.grid-resolutions", "33", "65", "--pipeline.model.grow-steps", "60", "--vis", "tensorboard"],
+        cwd=out,
+    )  # fmt: skip
+    config = out / "mic" / "poro-plenoxels" / "run" / "config.yml"
+    assert config.is_file()
+    return config
+
+
+def test_level_set_mesh_command_on_a_plenoxels_run(plenoxels_trained: Path):
+    # The same command on the voxel field (trilinear rho, SH colours): the mesh lies on the mic and projects onto the
+    # object in a test view. A field read in the wrong frame (the grid's [0, 1] coordinates instead of the world's)
+    # puts it elsewhere.
+    import trimesh
+    from nerfstudio.utils.eval_utils import eval_setup
+    from PIL import Image
+
+    from poro_nerfstudio.mesh_silhouette import camera_silhouette
+
+    out = plenoxels_trained.parent / "level_set"
+    run([str(BIN / "python"), "-m", "poro_nerfstudio.level_set", "--load-config", str(plenoxels_trained),
+         "--output-dir", str(out), "--resolution", "96"], cwd=plenoxels_trained.parent)  # fmt: skip
+    mesh = trimesh.load(out / "level_set_mesh.ply", process=False)
+    assert len(mesh.faces) > 1000
+    near_mic = ((mesh.vertices > MIC_LO - 0.1) & (mesh.vertices < MIC_HI + 0.1)).all(axis=1).mean()
+    assert near_mic > 0.9, f"{near_mic:.2f} of the vertices near the mic"
+    assert len(np.unique(mesh.visual.vertex_colors[:, :3] // 16, axis=0)) > 10, "colours from the SH grid"
+    _, pipeline, _, _ = eval_setup(plenoxels_trained, test_mode="test")
+    dataset = pipeline.datamanager.eval_dataset
+    alpha = np.asarray(Image.open(dataset.image_filenames[0]).convert("RGBA"))[..., 3] / 255.0
+    silhouette = camera_silhouette(mesh, dataset.cameras, 0)
+    on_object = float((silhouette & torch.from_numpy(alpha > 0.5)).sum() / silhouette.sum().clamp(min=1))
+    assert silhouette.sum() > 50 and on_object > 0.9, f"{on_object:.2f} of the mesh's pixels on the object"

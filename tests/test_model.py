@@ -50,6 +50,9 @@ class BallField(nn.Module):
     def colour_logits(self, geo_features: Tensor, directions: Tensor, camera_indices=None) -> Tensor:
         return 4.0 * (geo_features - self.centre) + directions
 
+    def set_active_levels(self, levels) -> None:
+        """The model's ``update_to_step`` sets the hash grid's level window; an analytic field has no levels."""
+
 
 def make_model(field: nn.Module, **config) -> torch.nn.Module:
     """A poro-nerfacto model on the Blender box, as ns-train sets it up, with ``field`` in place of the hash grid."""
@@ -272,8 +275,12 @@ def test_a_checkpoint_from_another_region_is_refused():
         (dict(init_accumulation=1.0), "init-accumulation must be in"),
         (dict(early_stop_eps=1.0), "early-stop-eps must be in"),
         (dict(mle_temp=1e-39), "mle-temp must be >= 1.18e-38"),
+        (dict(loss="mle", mle_start_step=-1), "mle-start-step must be an integer >= 0"),
+        (dict(loss="mle", mle_mse_mult=-1.0), "mle-mse-mult must be >= 0"),
+        (dict(mle_start_step=100), "but --pipeline.model.loss is 'mse'. Add --pipeline.model.loss mle"),
     ],
-    ids=["near>=far", "focus_margin", "min_weight", "mle_eps", "budget", "init_accumulation", "early_stop", "mle_temp"],
+    ids=["near>=far", "focus_margin", "min_weight", "mle_eps", "budget", "init_accumulation", "early_stop", "mle_temp",
+         "mle_start_step", "mle_mse_mult", "schedule_without_mle"],
 )
 def test_bad_config_values_fail_when_the_config_is_built(kwargs, message):
     """Before any data is read or any step is taken: the config's own checks, each naming the flag."""
@@ -370,3 +377,38 @@ def test_depth_does_not_depend_on_the_chunk_a_ray_is_rendered_in():
     assert empty.any() and (~empty).any(), "the test needs rays that miss the ball and rays that hit it"
     torch.testing.assert_close(halves, whole["depth"], rtol=0, atol=1e-6)
     assert torch.all(whole["depth"][empty] == model.near_plane), "a ray with no sample has the near plane's depth"
+
+
+@pytest.mark.parametrize("anchor", [0.0, 30.0])
+def test_the_mle_schedule_uses_mse_before_its_start_step_and_mle_plus_the_anchor_from_it(anchor):
+    """``mle_start_step`` K and ``mle_mse_mult`` c: before step K the loss is the composite's MSE alone; from K on it
+    is MLE (checked against the float64 loop :func:`losses.reference_mle_loss` on the same samples) plus c times the
+    MSE (checked against a hand-written mean of squares). The step comes from ``update_to_step``, as in training."""
+    from poro_nerfstudio.losses import reference_mle_loss
+
+    model = make_model(BallField(sharpness=50.0), loss="mle", mle_start_step=5, mle_mse_mult=anchor)
+    fill_grid(model)
+    model.train()
+    torch.manual_seed(0)
+    outputs = model.get_outputs(camera_rays(12))
+    gt = torch.rand(outputs["rgb"].shape[0], 3, generator=torch.Generator().manual_seed(3))
+    mse = ((outputs["rgb"].detach().double() - gt.double()) ** 2).mean()
+    sm = outputs["samples"]
+    assert sm["logits"].numel() > 0, "the test needs rays that hit the ball"
+    mle = reference_mle_loss(
+        sm["logits"].detach().double(), sm["colour_logits"].detach().double(), gt.double(),
+        sm["background"].double(), sm["ray_indices"], sm["num_rays"], deltas=sm["deltas"].detach().double(),
+        delta0=model.delta0,
+    ).mean()
+
+    model.update_to_step(4)
+    before = model.get_loss_dict(outputs, {"image": gt})
+    assert set(before) == {"rgb_loss"}
+    torch.testing.assert_close(before["rgb_loss"].double(), mse, rtol=1e-5, atol=0)
+
+    model.update_to_step(5)
+    after = model.get_loss_dict(outputs, {"image": gt})
+    assert set(after) == ({"mle_loss", "rgb_loss"} if anchor else {"mle_loss"})
+    torch.testing.assert_close(after["mle_loss"].double(), mle, rtol=1e-4, atol=0)
+    if anchor:
+        torch.testing.assert_close(after["rgb_loss"].double(), anchor * mse, rtol=1e-5, atol=0)
