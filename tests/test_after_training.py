@@ -219,7 +219,8 @@ def plenoxels_trained(tmp_path_factory) -> Path:
 def test_level_set_mesh_command_on_a_plenoxels_run(plenoxels_trained: Path):
     # The same command on the voxel field (trilinear rho, SH colours): the mesh lies on the mic and projects onto the
     # object in a test view. A field read in the wrong frame (the grid's [0, 1] coordinates instead of the world's)
-    # puts it elsewhere.
+    # puts it elsewhere. Level 0.1: after ITERS steps the voxel field is above rho = 0.5 at 0.007% of a 96^3 grid's
+    # vertices (a 420-face mesh) and above 0.1 at 0.36%; the grids sharpen later than the hash grid does.
     import trimesh
     from nerfstudio.utils.eval_utils import eval_setup
     from PIL import Image
@@ -228,7 +229,7 @@ def test_level_set_mesh_command_on_a_plenoxels_run(plenoxels_trained: Path):
 
     out = plenoxels_trained.parent / "level_set"
     run([str(BIN / "python"), "-m", "poro_nerfstudio.level_set", "--load-config", str(plenoxels_trained),
-         "--output-dir", str(out), "--resolution", "96"], cwd=plenoxels_trained.parent)  # fmt: skip
+         "--output-dir", str(out), "--resolution", "96", "--level", "0.1"], cwd=plenoxels_trained.parent)  # fmt: skip
     mesh = trimesh.load(out / "level_set_mesh.ply", process=False)
     assert len(mesh.faces) > 1000
     near_mic = ((mesh.vertices > MIC_LO - 0.1) & (mesh.vertices < MIC_HI + 0.1)).all(axis=1).mean()
