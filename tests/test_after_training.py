@@ -27,19 +27,22 @@ MIC_LO, MIC_HI = np.array([-1.21, -0.88, -0.73]), np.array([0.69, 1.06, 1.12])
 NEEDS_FFMPEG = pytest.mark.skipif(shutil.which("ffmpeg") is None, reason="ns-render's path modes need ffmpeg")
 
 
+def train_bundled(out: Path, method: str, *extra: str) -> Path:
+    """ns-train ``method`` on the bundled scene for ITERS steps into ``out``; returns the run's config.yml."""
+    run(
+        [str(BIN / "ns-train"), method, "--output-dir", str(out), "--experiment-name", "mic", "--timestamp", "run",
+         "--max-num-iterations", str(ITERS), "--steps-per-save", str(ITERS), "--vis", "tensorboard", *extra],
+        cwd=out,
+    )  # fmt: skip
+    config = out / "mic" / method / "run" / "config.yml"
+    assert config.is_file()
+    return config
+
+
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory) -> Path:
     """One ns-train run on the bundled scene with the default model; returns its config.yml."""
-    out = tmp_path_factory.mktemp("after")
-    run(
-        [str(BIN / "ns-train"), "poro-nerfacto", "--output-dir", str(out), "--experiment-name", "mic",
-         "--timestamp", "run", "--max-num-iterations", str(ITERS), "--steps-per-save", str(ITERS),
-         "--vis", "tensorboard"],
-        cwd=out,
-    )  # fmt: skip
-    config = out / "mic" / "poro-nerfacto" / "run" / "config.yml"
-    assert config.is_file()
-    return config
+    return train_bundled(tmp_path_factory.mktemp("after"), "poro-nerfacto")
 
 
 def read_ply(path: Path):
@@ -204,16 +207,8 @@ def test_level_set_command_refuses_a_bad_level(trained: Path):
 @pytest.fixture(scope="module")
 def plenoxels_trained(tmp_path_factory) -> Path:
     """One ns-train poro-plenoxels run on the bundled scene, long enough for an opaque mic; returns its config.yml."""
-    out = tmp_path_factory.mktemp("after_plenoxels")
-    run(
-        [str(BIN / "ns-train"), "poro-plenoxels", "--output-dir", str(out), "--experiment-name", "mic",
-         "--timestamp", "run", "--max-num-iterations", str(ITERS), "--steps-per-save", str(ITERS),
-         "--pipeline.model.grid-resolutions", "33", "65", "--pipeline.model.grow-steps", "60", "--vis", "tensorboard"],
-        cwd=out,
-    )  # fmt: skip
-    config = out / "mic" / "poro-plenoxels" / "run" / "config.yml"
-    assert config.is_file()
-    return config
+    return train_bundled(tmp_path_factory.mktemp("after_plenoxels"), "poro-plenoxels",
+                         "--pipeline.model.grid-resolutions", "33", "65", "--pipeline.model.grow-steps", "60")
 
 
 def test_level_set_mesh_command_on_a_plenoxels_run(plenoxels_trained: Path):
