@@ -1,4 +1,5 @@
-"""Ablation: poro-nerfacto's MSE loss against its maximum-likelihood (MLE) loss, at equal training time.
+"""Ablation: poro-nerfacto's (or poro-plenoxels', ``--field voxel``) MSE loss against its maximum-likelihood (MLE)
+loss, at equal training time.
 
 Both losses train poro-nerfacto on each scene (default lego_200 and mic_200) through :mod:`benchmarks.runs`, with the same
 time points, views and settings as the scoreboard's poro-nerfacto runs, so the two scripts share runs (a run done by
@@ -28,18 +29,21 @@ Usage::
 
     flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.ablation_mle --quick
     flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.ablation_mle
+    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.ablation_mle --field voxel --scenes lego_200 \
+        --time-points 60,120,300,600      # poro-plenoxels: ablation_mle_plenoxels.md
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 from benchmarks.cli import BENCHMARK_POINTS_S, add_common_arguments, quiet_warnings, run_study, specs_from_args
 from benchmarks.files import write_text
-from benchmarks.methods import PORO_METHODS
+from benchmarks.methods import PLENOXELS_METHODS, PORO_METHODS
 from benchmarks.plots import plot_panels
 from benchmarks.reports import (
     eval_view_names, fmt, group_rows, markdown_header, markdown_table, problems_markdown,
@@ -49,7 +53,8 @@ from benchmarks.runs import RunSpec
 from benchmarks.sweep import Results
 
 DEFAULT_SCENES = ("lego_200", "mic_200")
-MSE, MLE = PORO_METHODS
+FIELDS = {"hash": ("poro-nerfacto", PORO_METHODS), "voxel": ("poro-plenoxels", PLENOXELS_METHODS)}
+"""``--field``: the method (its name in reports) and its (MSE, MLE) harness methods."""
 METRICS: Tuple[Tuple[str, str, str, int], ...] = (
     ("psnr", "test PSNR (dB)", "higher", 2),
     ("ssim", "test SSIM", "higher", 4),
@@ -70,18 +75,20 @@ def winner(mse: Optional[float], mle: Optional[float], better: str, digits: int 
 
 
 def compare_scene(
-    rows: Sequence[Dict[str, Any]], scene: str
+    rows: Sequence[Dict[str, Any]], scene: str, methods: Tuple[str, str] = PORO_METHODS
 ) -> Tuple[Optional[Tuple[Dict[str, Any], Dict[str, Any]]], List[List[str]], Dict[str, str]]:
-    """(the two runs' rows at their last common point, the metric table's lines, winner by metric) for one scene."""
+    """(the two runs' rows at their last common point, the metric table's lines, winner by metric) for one scene;
+    ``methods``: the (MSE, MLE) harness methods."""
+    mse, mle = methods
     groups = group_rows(rows)
-    if (scene, MSE) not in groups or (scene, MLE) not in groups:
+    if (scene, mse) not in groups or (scene, mle) not in groups:
         return None, [], {}
-    by_point = {m: {float(r["point"]): r for r in groups[(scene, m)]} for m in (MSE, MLE)}
-    common = sorted(set(by_point[MSE]) & set(by_point[MLE]))
+    by_point = {m: {float(r["point"]): r for r in groups[(scene, m)]} for m in methods}
+    common = sorted(set(by_point[mse]) & set(by_point[mle]))
     if not common:
         return None, [], {}
     point = common[-1]
-    a, b = by_point[MSE][point], by_point[MLE][point]
+    a, b = by_point[mse][point], by_point[mle][point]
     lines, wins = [], {}
     for key, label, better, digits in METRICS:
         w = winner(a[key], b[key], better, digits)
@@ -91,11 +98,11 @@ def compare_scene(
     return (a, b), lines, wins
 
 
-def curves_table(rows: Sequence[Dict[str, Any]], scene: str) -> str:
+def curves_table(rows: Sequence[Dict[str, Any]], scene: str, methods: Tuple[str, str] = PORO_METHODS) -> str:
     """Test PSNR, training-batch PSNR and training loss of both runs at every point."""
     groups = group_rows(rows)
     body = []
-    for m in (MSE, MLE):
+    for m in methods:
         for r in groups.get((scene, m), []):
             body.append([m, f"{float(r['point']):g}", fmt(r["train_time_s"], 1), int(r["step"]), fmt(r["psnr"]),
                          fmt(r["train_psnr"]), f"{float(r['train_loss']):.4g}"])  # fmt: skip
@@ -105,17 +112,19 @@ def curves_table(rows: Sequence[Dict[str, Any]], scene: str) -> str:
 
 
 def write_report(results: Results, specs: Sequence[RunSpec], out_dir: Path, prefix: str,
-                 facts: Dict[str, str]) -> List[Path]:  # fmt: skip
+                 facts: Dict[str, str], field: str = "hash") -> List[Path]:  # fmt: skip
     """Write ``<prefix>.md`` and ``<prefix>_<scene>.png``; return the paths written."""
+    name, methods = FIELDS[field]
+    mse, mle = methods
     rows = results.rows
     written, groups = [], group_rows(rows)
     scenes = list(dict.fromkeys(r["scene"] for r in rows))
-    md = [markdown_header("Ablation: MSE vs MLE loss for poro-nerfacto, equal training time", facts,
+    md = [markdown_header(f"Ablation: MSE vs MLE loss for {name}, equal training time", facts,
                           protocol_notes(specs) + rows_note(rows))]  # fmt: skip
     md.append(problems_markdown(results))
     tally: Dict[str, Dict[str, int]] = {key: {} for key, *_ in METRICS}
     for scene in scenes:
-        pair, lines, wins = compare_scene(rows, scene)
+        pair, lines, wins = compare_scene(rows, scene, methods)
         resolution = next(r["resolution"] for r in rows if r["scene"] == scene)
         md.append(f"\n## {scene} ({resolution})\n\n")
         if pair is None:
@@ -129,19 +138,19 @@ def write_report(results: Results, specs: Sequence[RunSpec], out_dir: Path, pref
             md.append(markdown_table(["metric", "MSE", "MLE", "MLE - MSE", "better", "winner"], lines))
             for key, w in wins.items():
                 tally[key][w] = tally[key].get(w, 0) + 1
-        md.append("\nCurves:\n\n" + curves_table(rows, scene))
+        md.append("\nCurves:\n\n" + curves_table(rows, scene, methods))
         series = lambda key: {m: [(float(r["train_time_s"]), r[key]) for r in groups.get((scene, m), [])]  # noqa: E731
-                              for m in (MSE, MLE)}  # fmt: skip
+                              for m in methods}  # fmt: skip
         panels = [
             {"title": "test PSNR", "ylabel": "PSNR (dB)", "series": series("psnr")},
             {"title": "training-batch PSNR", "ylabel": "PSNR (dB)", "series": series("train_psnr")},
         ] + [
-            {"title": f"training loss, {m}", "ylabel": "mean loss since the previous point", "logy": m == MSE,
+            {"title": f"training loss, {m}", "ylabel": "mean loss since the previous point", "logy": m == mse,
              "series": {m: series("train_loss")[m]}}
-            for m in (MSE, MLE)
+            for m in methods
         ]  # fmt: skip
         path = out_dir / f"{prefix}_{scene}.png"
-        plot_panels(path, f"{scene} ({resolution}): MSE vs MLE loss, poro-nerfacto\n"
+        plot_panels(path, f"{scene} ({resolution}): MSE vs MLE loss, {name}\n"
                           f"{facts['machine']}; torch {facts['torch']}; commit {facts['commit']}", panels,
                     command=facts["command"])
         written.append(path)
@@ -157,11 +166,13 @@ def write_report(results: Results, specs: Sequence[RunSpec], out_dir: Path, pref
 def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     add_common_arguments(parser, default_points=BENCHMARK_POINTS_S, methods_help=None)
+    parser.add_argument("--field", choices=sorted(FIELDS), default="hash",
+                        help="hash: poro-nerfacto (the default); voxel: poro-plenoxels (prefix ablation_mle_plenoxels)")
     args = parser.parse_args(argv)
     quiet_warnings()
-    prefix = "ablation_mle_quick" if args.quick else "ablation_mle"
-    specs = specs_from_args(args, PORO_METHODS, DEFAULT_SCENES, {}, {})
-    return run_study(specs, args, prefix, write_report)
+    prefix = "ablation_mle" + ("_plenoxels" if args.field == "voxel" else "") + ("_quick" if args.quick else "")
+    specs = specs_from_args(args, FIELDS[args.field][1], DEFAULT_SCENES, {}, {})
+    return run_study(specs, args, prefix, functools.partial(write_report, field=args.field))
 
 
 if __name__ == "__main__":

@@ -120,6 +120,20 @@ def test_report_arithmetic_worked_examples():
     assert ablation_mle.winner(25.0, 26.0, "higher") == "MLE" and ablation_mle.winner(0.1, 0.2, "lower") == "MSE"
 
 
+def test_mle_ablation_compares_the_voxel_fields_runs_with_field_voxel():
+    # --field voxel: the comparison reads poro-plenoxels' two runs at their last common point, not poro-nerfacto's.
+    metrics = {key: 0.5 for key, *_ in ablation_mle.METRICS}
+    row = lambda method, point, psnr: {**metrics, "scene": "lego_200", "method": method, "point": point,  # noqa: E731
+                                       "train_time_s": point, "psnr": psnr}  # fmt: skip
+    rows = [row("poro-plenoxels-mse", 300.0, 27.0), row("poro-plenoxels-mse", 600.0, 29.0),
+            row("poro-plenoxels-mle", 600.0, 28.0), row("poro-nerfacto-mse", 600.0, 31.0)]  # fmt: skip
+    name, methods = ablation_mle.FIELDS["voxel"]
+    pair, _, wins = ablation_mle.compare_scene(rows, "lego_200", methods)
+    assert name == "poro-plenoxels" and pair is not None
+    assert [r["method"] for r in pair] == list(methods) and pair[0]["psnr"] == 29.0 and wins["psnr"] == "MSE"
+    assert ablation_mle.compare_scene(rows, "lego_200")[0] is None, "poro-nerfacto has no MLE run here"
+
+
 def test_per_scene_points_views_and_skips(tmp_path: Path):
     # Two scene folders; nerfacto gets 600,1800 s and 3 views everywhere but lego_400 (300 s, 1 view), and the MLE
     # run on lego_400 is skipped. A per-scene setting for a scene not in the list is an error, not silently unused.
