@@ -177,8 +177,8 @@ class PoroNerfactoModel(Model):
 
     def update_to_step(self, step: int) -> None:
         """State that follows the training step alone: the hash levels' coarse-to-fine window and the loss's schedule
-        (``mle_start_step``). nerfstudio calls this
-        when it loads a checkpoint (``ns-eval``, ``ns-render``, resuming), and the training callback before each step."""
+        (``mle_start_step``). nerfstudio calls this when it loads a checkpoint (``ns-eval``, ``ns-render``, resuming),
+        and the training callback before each step."""
         cfg = self.config
         self.field.set_active_levels(
             active_levels(step, cfg.hash_anneal_start_levels, cfg.num_levels, cfg.hash_anneal_steps)

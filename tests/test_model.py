@@ -19,6 +19,7 @@ from nerfstudio.data.scene_box import SceneBox
 
 from poro_nerfstudio.scene import SCENE_BOUNDED_KEY, SCENE_NEAR_KEY, SCENE_REGION_KEY, SCENE_SPREAD_KEY, SURROUND_SPREAD
 from poro_nerfstudio.geometry import ray_aabb_intersect
+from poro_nerfstudio.losses import reference_mle_loss
 from poro_nerfstudio.model_config import PoroNerfactoModelConfig
 
 BOX = 1.5  # the Blender scene box, [-1.5, 1.5]^3
@@ -384,8 +385,6 @@ def test_the_mle_schedule_uses_mse_before_its_start_step_and_mle_plus_the_anchor
     """``mle_start_step`` K and ``mle_mse_mult`` c: before step K the loss is the composite's MSE alone; from K on it
     is MLE (checked against the float64 loop :func:`losses.reference_mle_loss` on the same samples) plus c times the
     MSE (checked against a hand-written mean of squares). The step comes from ``update_to_step``, as in training."""
-    from poro_nerfstudio.losses import reference_mle_loss
-
     model = make_model(BallField(sharpness=50.0), loss="mle", mle_start_step=5, mle_mse_mult=anchor)
     fill_grid(model)
     model.train()
