@@ -45,13 +45,14 @@ import contextlib
 import gc
 import hashlib
 import json
+import math
 import random
 import statistics
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Literal, Optional, Tuple
+from typing import Any, Callable, Dict, List, Literal, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -234,6 +235,16 @@ def train_iteration(trainer: Any, step: int) -> Tuple[torch.Tensor, Dict[str, to
 
 
 # -- a run ------------------------------------------------------------------------------------------------------------
+def loss_jitter(losses: Sequence[float]) -> Optional[float]:
+    """The spread of a loss curve about its trend: the standard deviation of ``log(L_t / L_(t-1))`` over consecutive
+    steps (0.1: a typical step changes the loss by about 10 %). None for fewer than 3 finite, positive losses (a
+    non-finite or zero loss has no log; the run's guard stops at the first non-finite one)."""
+    logs = [math.log(v) for v in losses if math.isfinite(v) and v > 0]
+    if len(logs) < 3:
+        return None
+    return float(statistics.stdev(b - a for a, b in zip(logs, logs[1:])))
+
+
 def _progress(state: Dict[str, Any], unit: str) -> float:
     return state["train_time_s"] if unit == "s" else state["steps_done"]
 
@@ -368,6 +379,7 @@ class _Session:
             "train_rays_per_s": rays_per_batch * (state["steps_done"] - steps0) / max(interval_s, 1e-9),
             "rays_per_batch": rays_per_batch,
             "train_loss": float(statistics.fmean(losses)),
+            "train_loss_jitter": loss_jitter(losses),
             "train_psnr": float(statistics.fmean(train_psnrs)) if train_psnrs else None,
             "device": str(device),
         })  # fmt: skip

@@ -25,9 +25,10 @@ defaults, for test PSNR on every test image.
 defaults (16 levels, 2^17 rows per level, finest resolution 1024, MLP widths 64).
 
 ``activation`` (issue #15), at equal training time: the rho head's activation alone, porosity (the default)
-against nerfacto's density (``field_activation``), at three learning rates of the field's Adam (1e-3, 1e-2, 1e-1;
+against nerfacto's density (``field_activation``), the density at nerfacto's initial scale and at the scale that
+starts it where porosity starts (``density_init``), at three learning rates of the field's Adam (1e-3, 1e-2, 1e-1;
 the decay's final rate a tenth of each), on lego_200 and horns; one seed per invocation (``--seed``), three seeds
-for the study.
+for the study. ``activation_bf16``: the same variants under CPU bfloat16 autocast (``--cpu-bfloat16``).
 
 ``mle_schedule`` (issue #15), at equal training time on lego_200 to 600 s: MSE, MLE, MLE with the composite's MSE
 beside it as an anchor (``mle_mse_mult`` 100 and 1000), and MSE for the first 1,000 steps then MLE
@@ -99,6 +100,22 @@ FIELD_VARIANTS: Tuple[Tuple[str, Tuple[Tuple[str, Any], ...]], ...] = (
 )
 """The field study's variants; the widths study extends its widths-32 runs."""
 
+ACTIVATIONS: Tuple[Tuple[str, Tuple[Tuple[str, Any], ...]], ...] = (
+    ("porosity", ((M + "field_activation", "porosity"),)),
+    ("density, nerfacto's init", ((M + "field_activation", "density"), (M + "density_init", "nerfacto"))),
+    ("density, porosity's init", ((M + "field_activation", "density"), (M + "density_init", "porosity"))),
+)
+ACTIVATION_VARIANTS: Tuple[Tuple[str, Tuple[Tuple[str, Any], ...]], ...] = tuple(
+    (f"{label}, lr {lr:g}", (
+        *overrides,
+        ("optimizers.fields.optimizer.lr", lr),
+        ("optimizers.fields.scheduler.lr_final", lr / 10),
+    ))
+    for label, overrides in ACTIVATIONS for lr in (1e-3, 1e-2, 1e-1)
+)  # every setting pinned, so that the study means the same whichever is the default
+"""The activation study's nine variants: three activations (density at nerfacto's initial scale and at the one
+that starts it where porosity starts, ``density_init``) by three learning rates of the field's Adam."""
+
 STUDIES: Dict[str, Study] = {
     "skipping": Study(
         variants=(
@@ -141,21 +158,24 @@ STUDIES: Dict[str, Study] = {
         "32 against 64, everything else at the defaults. The widths-32 run on lego_200 is the field study's, extended.",
     ),
     "activation": Study(
-        variants=tuple(
-            (f"{activation}, lr {lr:g}", (
-                (M + "field_activation", activation),
-                ("optimizers.fields.optimizer.lr", lr),
-                ("optimizers.fields.scheduler.lr_final", lr / 10),
-            ))
-            for activation in ("porosity", "density") for lr in (1e-3, 1e-2, 1e-1)
-        ),  # every setting pinned, so that the study means the same whichever is the default
+        variants=ACTIVATION_VARIANTS,
         scenes=("lego_200", "horns"),
-        points="60,120,300",
+        points="60,120",
         unit="s",
         rays_per_batch=None,
         eval_views=8,
         question="Does the porosity activation itself (nothing else changed) train faster or more stably than "
         "nerfacto's density, across learning rates?",
+    ),
+    "activation_bf16": Study(
+        variants=tuple((f"{label}, bf16", (*overrides, ("cpu_bfloat16", True))) for label, overrides in
+                       ACTIVATION_VARIANTS),
+        scenes=("lego_200", "horns"),
+        points="60,120",
+        unit="s",
+        rays_per_batch=None,
+        eval_views=8,
+        question="The activation study's variants trained under CPU bfloat16 autocast (--cpu-bfloat16).",
     ),
     "mle_schedule": Study(
         variants=(

@@ -15,7 +15,9 @@ activations produce it, and nothing downstream of ``a`` knows which:
 
   so the weights, termination, the occupancy grid (``rho = sigmoid(a) = 1 - exp(-sigma delta0)``, nerfacc's
   occupancy test at step ``delta0``) and the MSE loss see nerfacto's ``tau`` exactly. ``s`` is nerfacto's
-  ``average_init_density`` (0.01) and there is no bias: nerfacto's initialisation.
+  ``average_init_density`` (0.01) and there is no bias: nerfacto's initialisation. Or ``s`` is
+  :func:`matched_density_scale`, which gives a fresh field (``h`` near 0) the porosity activation's logits: the two
+  activations then differ only in how ``tau`` grows with ``h`` (``e^h`` against ``softplus``), not where it starts.
 
 This lets the density-against-porosity study (issue #15) change the activation and nothing else.
 """
@@ -89,6 +91,24 @@ def density_logit(
             f"{average_init_density}."
         )
     return _DensityLogit.apply(h, math.log(delta0 * average_init_density))
+
+
+def matched_density_scale(logit_bias: float, delta0: float) -> float:
+    """The density scale ``s`` at which ``h = 0`` gives the porosity activation's logit ``b`` (its bias).
+
+    .. math:: s = \\operatorname{softplus}(b) / \\delta_0, \\qquad
+        \\log\\operatorname{expm1}(\\delta_0 s e^{0}) = \\log\\operatorname{expm1}(\\operatorname{softplus}(b)) = b
+
+    so ``tau = sigma delta = (delta / delta0) softplus(b)`` at ``h = 0`` under both activations. Near ``h = 0`` they
+    have the same slope to within ``x / 2`` (``d a / d h = x / (1 - e^{-x})`` at ``x = softplus(b)``, against 1).
+
+    Example: lego_200 (``b = -6.62``, ``delta0 = 0.0101``): ``s = 1.33e-3 / 0.0101 = 0.131``, 13x nerfacto's 0.01.
+    """
+    if not (math.isfinite(logit_bias) and delta0 > 0 and math.isfinite(delta0)):
+        raise ValueError(f"matched_density_scale needs a finite bias and a positive finite delta0, got {logit_bias}, "
+                         f"{delta0}.")
+    softplus_b = logit_bias + math.log1p(math.exp(-logit_bias)) if logit_bias > 0 else math.log1p(math.exp(logit_bias))
+    return softplus_b / delta0
 
 
 def reference_density_logit(h: Tensor, delta0: float, average_init_density: float = 0.01) -> Tensor:

@@ -30,6 +30,7 @@ from nerfstudio.models.base_model import Model
 from nerfstudio.utils import colormaps
 
 from poro_nerfstudio import compositing, diagnostics, host_memory, losses, regularizers
+from poro_nerfstudio.activation import matched_density_scale
 from poro_nerfstudio.contraction import InfNormContraction
 from poro_nerfstudio.scene import SCENE_BOUNDED_KEY, SCENE_NEAR_KEY, SCENE_REGION_KEY, SCENE_SPREAD_KEY, SURROUND_SPREAD
 from poro_nerfstudio.field import PoroField, active_levels, initial_logit
@@ -100,6 +101,7 @@ class PoroNerfactoModel(Model):
         """The field over the box ``aabb`` [2, 3] (``diagonal``: its length): the hash-grid :class:`PoroField`."""
         cfg = self.config
         use_appearance = cfg.use_appearance_embedding
+        bias = initial_logit(diagonal, self.delta0, cfg.init_accumulation)
         return PoroField(
             aabb=aabb,
             num_levels=cfg.num_levels,
@@ -115,10 +117,12 @@ class PoroNerfactoModel(Model):
             spatial_distortion=None if self.bounded else InfNormContraction(),
             num_images=self.num_train_data if use_appearance else 0,
             appearance_embedding_dim=cfg.appearance_embedding_dim,
-            logit_bias=initial_logit(diagonal, self.delta0, cfg.init_accumulation),
+            logit_bias=bias,
             activation=cfg.field_activation,
             delta0=self.delta0,
-            average_init_density=cfg.average_init_density,
+            average_init_density=(
+                cfg.average_init_density if cfg.density_init == "nerfacto" else matched_density_scale(bias, self.delta0)
+            ),
         )
 
     def _field_region(self, metadata: dict, surround: bool) -> Tensor:

@@ -159,7 +159,13 @@ class PoroNerfactoModelConfig(ModelConfig):
     bias), handed to the same renderer, sampler and grid as the porosity logit of the same ``tau``. For the
     density-against-porosity study (issue #15); "density" trains with the "mse" loss only."""
     average_init_density: float = 0.01
-    """nerfacto's ``average_init_density`` (its default): the density activation's scale ``s``. Unused otherwise."""
+    """nerfacto's ``average_init_density`` (its default): the density activation's scale ``s``, with
+    ``density_init="nerfacto"``. Unused otherwise."""
+    density_init: Literal["nerfacto", "porosity"] = "nerfacto"
+    """The density activation's scale ``s``: "nerfacto" (``average_init_density``), or "porosity" (``s =
+    softplus(b) / delta0`` with ``b`` the porosity activation's bias, set by ``init_accumulation``), so that a fresh
+    field's raw output ``h`` gives the same logit, and the same ``tau``, under either activation
+    (:func:`poro_nerfstudio.activation.matched_density_scale`). Density activation only."""
     # -- skipping
     skip_empty_space: bool = True
     """March only through occupied cells of the occupancy grid. False: uniform sampling, every ``delta0`` step between
@@ -298,6 +304,10 @@ class PoroNerfactoModelConfig(ModelConfig):
                 "--pipeline.model.field-activation density trains with --pipeline.model.loss mse only: the MLE loss's "
                 "-log rho term differentiates trunc_exp's saturated gradient into e^(-15 - h) for h < -15, unbounded. "
                 "Use --pipeline.model.loss mse, or the porosity activation with MLE."
+            )
+        if self.density_init not in ("nerfacto", "porosity"):
+            raise ValueError(
+                f"--pipeline.model.density-init must be 'nerfacto' or 'porosity', got {self.density_init!r}."
             )
         if not self.average_init_density > 0:
             raise ValueError(f"--pipeline.model.average-init-density must be > 0, got {self.average_init_density}.")

@@ -1,7 +1,8 @@
 """nerfstudio's Trainer, made safe for CPU runs: a CPU fallback, safe checkpoints, interrupts that save, a NaN guard.
 
 - **CPU fallback.** ``--machine.device-type cuda`` (nerfstudio's default) on a machine without CUDA trains on the CPU,
-  and says so, instead of failing; mixed precision is turned off there (CPU autocast would run in bfloat16).
+  and says so, instead of failing; mixed precision is turned off there, unless ``--cpu-bfloat16 True`` asks for
+  CPU autocast in bfloat16 (no grad scaler: bfloat16 has float32's range).
 - **Checkpoints** are atomic, durable and numpy-free (``weights_only``-loadable), and hold the random streams
   (:mod:`poro_nerfstudio.checkpoints` writes and reads them).
 - **A resumed run ends where the uninterrupted one would.** ``--max-num-iterations`` (or the automatic length) is the
@@ -86,6 +87,12 @@ class PoroTrainerConfig(TrainerConfig):
     row that the scaler skipped for a non-finite loss or gradient. Each skip halves the scale (65536 -> 64 after 10),
     which cures float16 gradient overflow within a few steps; a NaN, or an inf in the forward pass, it never cures."""
 
+    cpu_bfloat16: bool = False
+    """On the CPU: run the forward pass and the loss under ``torch.autocast("cpu", dtype=torch.bfloat16)`` (what
+    ``--mixed-precision`` does on CUDA, in float16 there). Autocast casts the MLPs' matmuls to bfloat16; the encoder's
+    gathers, the renderer and the losses compute in float32 on bfloat16 inputs (docs/half_precision.md). No grad
+    scaler: bfloat16 has float32's exponent range. Ignored on CUDA, where ``--mixed-precision`` decides."""
+
     def __post_init__(self) -> None:
         value = self.max_skipped_steps
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -139,6 +146,9 @@ class PoroTrainer(Trainer):
         if config.machine.device_type == "cpu":
             config.mixed_precision = False
         super().__init__(config, local_rank=local_rank, world_size=world_size)
+        if self.device == "cpu" and getattr(config, "cpu_bfloat16", False):
+            self.mixed_precision = True  # nerfstudio's train_iteration: torch.autocast("cpu"), bfloat16 by default
+            CONSOLE.print("Training on the CPU under bfloat16 autocast (--cpu-bfloat16).")
         self._nonfinite = False
         self._interrupted: Optional[int] = None  # the signal received during training, if any
         self._scale_before: Optional[float] = None  # the grad scaler's scale at this step's optimiser step

@@ -15,7 +15,7 @@ from nerfstudio.cameras.rays import Frustums, RaySamples
 from nerfstudio.data.scene_box import SceneBox
 from nerfstudio.field_components.activations import trunc_exp
 
-from poro_nerfstudio.activation import TRUNC_EXP_LIMIT, density_logit, reference_density_logit
+from poro_nerfstudio.activation import TRUNC_EXP_LIMIT, density_logit, matched_density_scale, reference_density_logit
 from poro_nerfstudio.field import PoroField
 from poro_nerfstudio.model_config import PoroNerfactoModelConfig
 from poro_nerfstudio.scene import SCENE_BOUNDED_KEY
@@ -154,9 +154,47 @@ def test_model_trains_with_the_density_activation():
         (dict(field_activation="density", loss="mle"), "trains with --pipeline.model.loss mse only"),
         (dict(field_activation="sigma"), "field-activation must be 'porosity' or 'density'"),
         (dict(average_init_density=0.0), "average-init-density must be > 0"),
+        (dict(density_init="ngp"), "density-init must be 'nerfacto' or 'porosity'"),
     ],
-    ids=["density+mle", "unknown", "scale"],
+    ids=["density+mle", "unknown", "scale", "init"],
 )
 def test_bad_activation_settings_fail_when_the_config_is_built(kwargs, message):
     with pytest.raises(ValueError, match=message):
         PoroNerfactoModelConfig(**kwargs)
+
+
+@pytest.mark.parametrize("bias", [-12.0, -6.62, 0.0, 3.0])
+def test_matched_scale_starts_density_where_porosity_starts(bias):
+    """At ``h = 0`` the matched scale gives the porosity bias back as the logit, so ``tau`` at every step agrees; the
+    scale is checked against softplus written in float64."""
+    s = matched_density_scale(bias, DELTA0)
+    expected = float(torch.nn.functional.softplus(torch.tensor(bias, dtype=torch.float64))) / DELTA0
+    assert s == pytest.approx(expected, rel=1e-12)
+    h0 = torch.zeros(4)
+    torch.testing.assert_close(density_logit(h0, DELTA0, s), torch.full((4,), bias), rtol=0.0, atol=1e-5)
+    deltas = torch.tensor([0.1, 1.0, 10.0, 100.0]) * DELTA0
+    torch.testing.assert_close(
+        tau_from_logits(density_logit(h0, DELTA0, s), deltas, DELTA0),
+        tau_from_logits(torch.full((4,), bias), deltas, DELTA0), rtol=1e-5, atol=0.0,
+    )  # fmt: skip
+
+
+def test_model_density_init_porosity_uses_the_matched_scale():
+    """``density_init="porosity"`` hands the field softplus(b) / delta0 (b: the porosity bias this model computes);
+    "nerfacto" hands it ``average_init_density``. A fresh density field then renders the porosity field's logits where
+    its head outputs 0."""
+    scene_box = SceneBox(aabb=torch.tensor([[-1.5] * 3, [1.5] * 3]))
+    small = dict(num_levels=4, log2_hashmap_size=12, max_res=64)
+    meta = {SCENE_BOUNDED_KEY: True}
+    porosity = PoroNerfactoModelConfig(**small).setup(scene_box=scene_box, num_train_data=4, metadata=meta)
+    b = porosity.field.logit_bias
+    for init, scale in (("nerfacto", 0.01), ("porosity", math.log1p(math.exp(b)) / porosity.delta0)):
+        cfg = PoroNerfactoModelConfig(**small, field_activation="density", density_init=init)
+        model = cfg.setup(scene_box=scene_box, num_train_data=4, metadata=meta)
+        assert model.field.average_init_density == pytest.approx(scale, rel=1e-9), init
+    last = model.field.mlp_base[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.zero_()  # h = 0 everywhere
+    x = torch.rand(50, 3) * 3 - 1.5
+    torch.testing.assert_close(model.field.logits(x), torch.full((50,), float(b)), rtol=0.0, atol=1e-4)

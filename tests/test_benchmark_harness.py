@@ -286,3 +286,15 @@ def test_every_study_override_names_a_real_setting_of_the_method_config():
     config = copy.deepcopy(poro_nerfacto.config)
     with pytest.raises(AttributeError, match="no key 'feilds'"):
         set_dotted(config, "optimizers.feilds.optimizer.lr", 1e-3)
+
+
+def test_loss_jitter_is_the_spread_of_step_to_step_log_ratios():
+    """Against numpy on a noisy decreasing curve; a trend alone (a geometric decay) has no jitter; too few finite
+    losses give None."""
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    curve = 0.05 * np.exp(-np.arange(200) / 80) * np.exp(rng.normal(0, 0.1, 200))
+    assert runs.loss_jitter(list(curve)) == pytest.approx(float(np.std(np.diff(np.log(curve)), ddof=1)), rel=1e-9)
+    assert runs.loss_jitter(list(0.05 * 0.99 ** np.arange(50))) == pytest.approx(0.0, abs=1e-12)
+    assert runs.loss_jitter([0.1, float("nan"), 0.2]) is None

@@ -93,6 +93,22 @@ def test_nerfstudio_iteration_runs_with_the_guard_and_logs_gradients(tmp_path: P
     assert not torch.equal(before, trainer.pipeline.model.field.encoding.table), "the optimiser stepped"
 
 
+@pytest.mark.parametrize("bfloat16", [False, True])
+def test_cpu_bfloat16_runs_the_forward_pass_under_autocast(tmp_path: Path, bfloat16: bool):
+    """``--cpu-bfloat16 True``: the field's MLPs run in bfloat16 during training (nerfstudio's autocast block), with
+    no grad scaler; off (the default), they run in float32. The step is finite and moves the table either way."""
+    trainer = tiny_trainer(tmp_path, cpu_bfloat16=bfloat16)
+    seen = []
+    hook = trainer.pipeline.model.field.mlp_base.register_forward_hook(lambda m, i, out: seen.append(out.dtype))
+    before = trainer.pipeline.model.field.encoding.table.detach().clone()
+    loss, _, _ = trainer.train_iteration(0)
+    hook.remove()
+    assert seen and set(seen) == {torch.bfloat16 if bfloat16 else torch.float32}
+    assert not trainer.grad_scaler.is_enabled()
+    assert torch.isfinite(loss) and loss.dtype == torch.float32
+    assert not torch.equal(before, trainer.pipeline.model.field.encoding.table)
+
+
 def test_training_stops_on_nan_and_writes_no_bad_checkpoint(tmp_path: Path, monkeypatch):
     trainer = tiny_trainer(tmp_path)
     real = trainer.pipeline.model.get_loss_dict
