@@ -28,8 +28,10 @@ Usage (``--scene`` trains with ``ns-train`` first, into ``--runs-dir``, and reus
     flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.mesh_iou --scene lego_200 --steps 1200 \
         --method poro-plenoxels --name lego_200_plenoxels
     flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.mesh_iou --load-config outputs/.../config.yml
+    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.mesh_iou --run-dir benchmarks/runs/<run_id> --name N
 
-Writes ``--out-dir``/``mesh_iou_<name>.md`` (the header facts, the summary, the per-view table) and prints it.
+Writes ``--out-dir``/``mesh_iou_<name>.md`` (the header facts, the summary, the per-view table) and ``.json`` (the
+summary), and prints the Markdown.
 """
 
 from __future__ import annotations
@@ -48,7 +50,7 @@ import torch
 from benchmarks import provenance
 from benchmarks.cli import DEFAULT_DATA_ROOT, DEFAULT_RESULTS_DIR, quiet_warnings
 from benchmarks.evaluation import load_ground_truth, view_metrics
-from benchmarks.files import write_text
+from benchmarks.files import write_json, write_text
 from benchmarks.reports import fmt, markdown_header, markdown_table
 from benchmarks.scenes import PROTOCOL_EVERY, PROTOCOL_VIEWS, protocol_scene, resolve_scene
 from poro_nerfstudio.level_set import check_level
@@ -88,15 +90,44 @@ def protocol_indices(dataset: Any) -> List[int]:
     return picked
 
 
+def load_harness_run(run_dir: Path) -> Tuple[Any, int]:
+    """The pipeline of a benchmark harness run (:mod:`benchmarks.runs`: ``state.json`` and its checkpoint, no
+    ``config.yml``), rebuilt from the run's fingerprint (method, scene, seed, overrides) and in eval mode, and its
+    step."""
+    from benchmarks.runs import _load_checkpoint, build_config, read_state, set_dotted
+
+    state = read_state(run_dir)
+    if state is None or not state.get("checkpoint"):
+        raise SystemExit(f"--run-dir {run_dir}: no state.json with a checkpoint; pass a folder the benchmark harness "
+                         "trained (benchmarks.runs), or --load-config for an ns-train run.")
+    fp = state["fingerprint"]
+    config = build_config(fp["method"], protocol_scene(Path(fp["scene"]), run_dir.parent / "scenes"),
+                          run_dir / "nerfstudio", device=fp["device"], rays_per_batch=fp["rays_per_batch"],
+                          seed=fp["seed"])  # fmt: skip
+    for dotted, value in fp["overrides"]:
+        set_dotted(config, dotted, value)
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup(test_mode="test")
+    _load_checkpoint(trainer, run_dir / state["checkpoint"])
+    trainer.pipeline.eval()
+    return trainer.pipeline, int(state["steps_done"])
+
+
 @torch.no_grad()
-def score(config: Path, resolution: int, levels: Sequence[float]) -> Dict[str, Any]:
-    """Extract the meshes of the run ``config`` at ``levels``; score them and the renderer on the protocol views."""
+def score(config: Optional[Path], resolution: int, levels: Sequence[float], run_dir: Optional[Path] = None
+          ) -> Dict[str, Any]:  # fmt: skip
+    """Extract the meshes of the run (an ns-train ``config``, or a harness ``run_dir``) at ``levels``; score them and
+    the renderer on the protocol views."""
     from nerfstudio.utils.eval_utils import eval_setup
 
     from poro_nerfstudio.level_set import level_set_mesh
     from poro_nerfstudio.mesh_silhouette import camera_silhouette, silhouette_iou
 
-    _, pipeline, _, step = eval_setup(config, test_mode="test")
+    if run_dir is not None:
+        pipeline, step = load_harness_run(run_dir)
+        config = run_dir
+    else:
+        _, pipeline, _, step = eval_setup(config, test_mode="test")
     model, dataset = pipeline.model, pipeline.datamanager.eval_dataset
     meshes, mesh_s = [], []
     for level in levels:
@@ -167,6 +198,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     source.add_argument("--scene", help="'bundled' (the 100x100 mic), or a Blender scene folder or name under "
                                         "--data-root (e.g. lego_200): trained with ns-train first")  # fmt: skip
     source.add_argument("--load-config", type=Path, help="an existing run's config.yml to score")
+    source.add_argument("--run-dir", type=Path, help="a benchmark harness run folder (state.json and a checkpoint), "
+                        "e.g. one of a variants study's runs, to score at its last point")
     parser.add_argument("--steps", type=int, default=1000, help="training iterations with --scene")
     parser.add_argument("--method", choices=("poro-nerfacto", "poro-plenoxels"), default="poro-nerfacto",
                         help="the method --scene trains")  # fmt: skip
@@ -189,14 +222,21 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         config, note = train(folder, args.steps, args.runs_dir, args.method)
         extra_note = f"; {note}"
         name = args.name or folder.name.split("_every")[0]
+    elif args.run_dir is not None:
+        config, scene, extra_note = None, f"harness run {args.run_dir.name}", ""
+        name = args.name or args.run_dir.name
     else:
         config, scene, extra_note = args.load_config, str(args.load_config), ""
         name = args.name or "run"
     for level in args.levels:
         check_level(level)
-    result = score(config, args.resolution, args.levels)
+    result = score(config, args.resolution, args.levels, run_dir=args.run_dir)
     text = report(result, facts, scene + extra_note, args.resolution)
     write_text(args.out_dir / f"mesh_iou_{name}.md", text)
+    summary = {k: result[k] for k in ("step", "render_iou", "silhouette_error", "floater_mass", "psnr")}
+    summary["config"] = str(result["config"])
+    summary["meshes"] = [{k: m[k] for k in ("level", "mesh_iou", "mesh_precision", "faces")} for m in result["meshes"]]
+    write_json(args.out_dir / f"mesh_iou_{name}.json", summary)
     print(text)
     return 0
 

@@ -69,6 +69,16 @@ def test_harness_trains_resumes_and_skips(tmp_path: Path, monkeypatch: pytest.Mo
     assert table[1]["train_time_s"] > table[0]["train_time_s"]
     run_dir = runs_dir / spec(ITERS).run_id
     assert [p.name for p in run_dir.glob("*.ckpt")] == [f"step-{ITERS[-1]:09d}.ckpt"]  # only the last point's
+    assert all(r["train_loss_jitter"] is not None and r["train_loss_jitter"] >= 0 for r in table)
+
+    # mesh_iou --run-dir rebuilds the run from its state.json: the same step, and the same test PSNR as its row.
+    from benchmarks.evaluation import evaluate
+    from benchmarks.mesh_iou import load_harness_run
+
+    pipeline, step = load_harness_run(run_dir)
+    assert step == ITERS[-1] and not pipeline.training
+    again_metrics = evaluate(pipeline.model, pipeline.datamanager.eval_dataset, [0, 12])
+    assert again_metrics["psnr"] == pytest.approx(table[1]["psnr"], abs=1e-3)
 
     # 3) the same request again: finished, so no trainer is set up, nothing is trained, and the CSV is unchanged.
     build_config = runs.build_config  # the name run() builds its config with
@@ -298,3 +308,40 @@ def test_loss_jitter_is_the_spread_of_step_to_step_log_ratios():
     assert runs.loss_jitter(list(curve)) == pytest.approx(float(np.std(np.diff(np.log(curve)), ddof=1)), rel=1e-9)
     assert runs.loss_jitter(list(0.05 * 0.99 ** np.arange(50))) == pytest.approx(0.0, abs=1e-12)
     assert runs.loss_jitter([0.1, float("nan"), 0.2]) is None
+
+
+def test_activation_summary_counts_guard_stops_and_worse_runs(tmp_path: Path):
+    """Two seeds' reports written by hand: medians and ranges of PSNR, a run stopped by the guard before its first
+    row (found through the rebuilt run ids), and a run that got worse, land in the right rows."""
+    import argparse as ap
+
+    from benchmarks import activation_summary
+    from benchmarks.variants import STUDIES, specs_for
+
+    data_root = Path(__file__).resolve().parents[1] / "poro_nerfstudio" / "scene_data"
+    scene = "mic_100"
+    assert (data_root / scene).is_dir()
+    study = STUDIES["activation"]
+    for seed, psnrs in ((1, (20.0, 25.0)), (2, (22.0, 19.0))):
+        args = ap.Namespace(scenes=[scene], points=study.points, data_root=data_root, eval_views=None,
+                            rays_per_batch=None, device="cpu", seed=seed)
+        labelled = specs_for(study, args)
+        rows = []
+        for label, spec in labelled[:2]:  # porosity at lr 1e-3 and 1e-2
+            for point, psnr in zip((60.0, 120.0), psnrs):
+                rows.append(dict.fromkeys(CSV_FIELDS) | {"run_id": spec.run_id, "scene": scene, "point": point,
+                                                         "psnr": psnr, "step": 10 * point, "train_loss_jitter": 0.1 * seed,
+                                                         "notes": f"variant: {label}"})
+        write_csv(tmp_path / f"activation_{scene}_s{seed}.csv", rows)
+        failed = labelled[3].spec if hasattr(labelled[3], "spec") else labelled[3][1]  # density, nerfacto's, 1e-3
+        (tmp_path / f"activation_{scene}_s{seed}.md").write_text(
+            f"# report\n\n**Failed runs:**\n\n- {failed.run_id}: NonFiniteError: step 5: loss term 'rgb_loss' is nan\n"
+        )
+    records = activation_summary.collect(tmp_path, data_root)
+    assert len(records) == 6
+    table = {(r[2], r[3]): r for r in activation_summary.summary_rows(records, (60.0, 120.0))}
+    porosity = table[("porosity", "0.001")]
+    assert porosity[4] == "2" and porosity[5] == "21.00 [20.00, 22.00]" and porosity[6] == "22.00 [19.00, 25.00]"
+    assert porosity[7] == "0 / 0 / 1"  # seed 2 went from 22 to 19 dB
+    assert porosity[8] == "0.150"
+    assert table[("density, nerfacto's init", "0.001")][7] == "2 / 0 / 0"
