@@ -235,6 +235,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     write_text(args.out_dir / f"mesh_iou_{name}.md", text)
     summary = {k: result[k] for k in ("step", "render_iou", "silhouette_error", "floater_mass", "psnr")}
     summary["config"] = str(result["config"])
+    summary["command"] = facts["command"]
     summary["meshes"] = [{k: m[k] for k in ("level", "mesh_iou", "mesh_precision", "faces")} for m in result["meshes"]]
     write_json(args.out_dir / f"mesh_iou_{name}.json", summary)
     print(text)
