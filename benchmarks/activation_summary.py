@@ -101,13 +101,18 @@ def collect(results_dir: Path, data_root: Path) -> List[Dict[str, Any]]:
     return records
 
 
+def _present(values: Sequence[Optional[float]]) -> List[float]:
+    """``values`` without the missing ones (None, or nan: an empty CSV cell or a metric a scene has none of)."""
+    return [v for v in values if v is not None and not (isinstance(v, float) and math.isnan(v))]
+
+
 def _median(values: Sequence[Optional[float]]) -> Optional[float]:
-    values = [v for v in values if v is not None and not (isinstance(v, float) and math.isnan(v))]
+    values = _present(values)
     return statistics.median(values) if values else None
 
 
 def _range(values: Sequence[Optional[float]]) -> str:
-    values = [v for v in values if v is not None and not (isinstance(v, float) and math.isnan(v))]
+    values = _present(values)
     if not values:
         return "-"
     med = statistics.median(values)

@@ -90,29 +90,6 @@ def protocol_indices(dataset: Any) -> List[int]:
     return picked
 
 
-def load_harness_run(run_dir: Path) -> Tuple[Any, int]:
-    """The pipeline of a benchmark harness run (:mod:`benchmarks.runs`: ``state.json`` and its checkpoint, no
-    ``config.yml``), rebuilt from the run's fingerprint (method, scene, seed, overrides) and in eval mode, and its
-    step."""
-    from benchmarks.runs import _load_checkpoint, build_config, read_state, set_dotted
-
-    state = read_state(run_dir)
-    if state is None or not state.get("checkpoint"):
-        raise SystemExit(f"--run-dir {run_dir}: no state.json with a checkpoint; pass a folder the benchmark harness "
-                         "trained (benchmarks.runs), or --load-config for an ns-train run.")
-    fp = state["fingerprint"]
-    config = build_config(fp["method"], protocol_scene(Path(fp["scene"]), run_dir.parent / "scenes"),
-                          run_dir / "nerfstudio", device=fp["device"], rays_per_batch=fp["rays_per_batch"],
-                          seed=fp["seed"])  # fmt: skip
-    for dotted, value in fp["overrides"]:
-        set_dotted(config, dotted, value)
-    trainer = config.setup(local_rank=0, world_size=1)
-    trainer.setup(test_mode="test")
-    _load_checkpoint(trainer, run_dir / state["checkpoint"])
-    trainer.pipeline.eval()
-    return trainer.pipeline, int(state["steps_done"])
-
-
 @torch.no_grad()
 def score(config: Optional[Path], resolution: int, levels: Sequence[float], run_dir: Optional[Path] = None
           ) -> Dict[str, Any]:  # fmt: skip
@@ -120,11 +97,12 @@ def score(config: Optional[Path], resolution: int, levels: Sequence[float], run_
     the renderer on the protocol views."""
     from nerfstudio.utils.eval_utils import eval_setup
 
+    from benchmarks.runs import load_trained
     from poro_nerfstudio.level_set import level_set_mesh
     from poro_nerfstudio.mesh_silhouette import camera_silhouette, silhouette_iou
 
     if run_dir is not None:
-        pipeline, step = load_harness_run(run_dir)
+        pipeline, step = load_trained(run_dir)
         config = run_dir
     else:
         _, pipeline, _, step = eval_setup(config, test_mode="test")

@@ -249,6 +249,37 @@ def _progress(state: Dict[str, Any], unit: str) -> float:
     return state["train_time_s"] if unit == "s" else state["steps_done"]
 
 
+def run_config(method: str, scene: Path, device: str, rays_per_batch: Optional[int], seed: int,
+               overrides: Sequence[Tuple[str, Any]], run_dir: Path) -> Any:
+    """The TrainerConfig of the run in ``run_dir`` (under a runs folder, whose ``scenes/`` holds the protocol copies
+    of the scenes): the method's config on the protocol scene, its settings, then ``overrides``."""
+    config = build_config(
+        method, protocol_scene(scene, run_dir.parent / "scenes"), run_dir / "nerfstudio",
+        device=device, rays_per_batch=rays_per_batch, seed=seed,
+    )  # fmt: skip
+    for dotted, value in overrides:
+        set_dotted(config, dotted, value)
+    return config
+
+
+def load_trained(run_dir: Path) -> Tuple[Any, int]:
+    """The pipeline of a trained run (``state.json`` and its checkpoint, no ``config.yml``), rebuilt from the run's
+    fingerprint by :func:`run_config` and in eval mode, and its step. Exits naming the problem if ``run_dir`` has no
+    checkpoint."""
+    state = read_state(run_dir)
+    if state is None or not state.get("checkpoint"):
+        raise SystemExit(f"--run-dir {run_dir}: no state.json with a checkpoint; pass a folder the benchmark harness "
+                         "trained (benchmarks.runs), or --load-config for an ns-train run.")
+    fp = state["fingerprint"]
+    config = run_config(fp["method"], Path(fp["scene"]), fp["device"], fp["rays_per_batch"], fp["seed"],
+                        fp["overrides"], run_dir)  # fmt: skip
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup(test_mode="test")
+    _load_checkpoint(trainer, run_dir / state["checkpoint"])
+    trainer.pipeline.eval()
+    return trainer.pipeline, int(state["steps_done"])
+
+
 def run(spec: RunSpec, runs_dir: Path, on_row: Optional[Callable[[Dict[str, Any]], None]] = None) -> Dict[str, Any]:
     """Train and evaluate ``spec`` up to its last point, resuming or skipping as the module doc says.
 
@@ -262,12 +293,7 @@ def run(spec: RunSpec, runs_dir: Path, on_row: Optional[Callable[[Dict[str, Any]
     state = read_state(run_dir)
     if state is not None:
         _check_fingerprint(state, spec, run_dir)
-    config = build_config(
-        spec.method, protocol_scene(spec.scene, Path(runs_dir) / "scenes"), run_dir / "nerfstudio",
-        device=spec.device, rays_per_batch=spec.rays_per_batch, seed=spec.seed,
-    )  # fmt: skip
-    for dotted, value in spec.overrides:
-        set_dotted(config, dotted, value)
+    config = run_config(spec.method, spec.scene, spec.device, spec.rays_per_batch, spec.seed, spec.overrides, run_dir)
     if state is None:
         state = new_state(spec, model_settings(config))
     else:

@@ -71,11 +71,9 @@ def test_harness_trains_resumes_and_skips(tmp_path: Path, monkeypatch: pytest.Mo
     assert [p.name for p in run_dir.glob("*.ckpt")] == [f"step-{ITERS[-1]:09d}.ckpt"]  # only the last point's
     assert all(r["train_loss_jitter"] is not None and r["train_loss_jitter"] >= 0 for r in table)
 
-    # mesh_iou --run-dir rebuilds the run from its state.json: the same step, and the same test PSNR as its row.
+    # load_trained (mesh_iou --run-dir) rebuilds the run from its state.json: the same step, and the same test PSNR as its row.
     from benchmarks.evaluation import evaluate
-    from benchmarks.mesh_iou import load_harness_run
-
-    pipeline, step = load_harness_run(run_dir)
+    pipeline, step = runs.load_trained(run_dir)
     assert step == ITERS[-1] and not pipeline.training
     again_metrics = evaluate(pipeline.model, pipeline.datamanager.eval_dataset, [0, 12])
     assert again_metrics["psnr"] == pytest.approx(table[1]["psnr"], abs=1e-3)
