@@ -1,0 +1,172 @@
+"""Benchmark: the time to render one frame of a trained run, as the viewer renders it, and where the time goes.
+
+The viewer renders a frame with ``model.get_outputs_for_camera`` under ``torch.no_grad`` (nerfstudio's
+``RenderStateMachine``), the whole frame in chunks of ``eval_num_rays_per_chunk`` rays. This benchmark does the same
+for a test camera of the run's data rescaled to ``--width`` pixels (the aspect kept), ``--repeats`` times after one
+warm-up, and reports the median frame time, its range, rays/s and the samples per ray. A second pass times the
+model's steps (march, selection and field, colour head, compositing, the diagnostics and export outputs) by wrapping
+them with timers: their sum is the frame's time less nerfstudio's chunking and concatenation.
+
+Run (from the repo root, under the lock)::
+
+    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.bench_render \\
+        --load-config outputs/mic/poro-nerfacto/main/config.yml --width 200 --name mic_200
+
+Writes ``benchmarks/results/render_frame_<name>.md`` (``--out-dir``), headed by the command that made it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from collections import defaultdict
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Callable, Dict, List, Optional, Sequence
+
+import torch
+
+from benchmarks import provenance
+from benchmarks.cli import DEFAULT_RESULTS_DIR
+from benchmarks.files import write_text
+from benchmarks.reports import fmt, markdown_header, markdown_table
+
+STEPS = ("_march", "_select_and_evaluate", "field.colour_logits", "_composite", "diagnostics.sample_counts",
+         "diagnostics.export_outputs")  # fmt: skip
+"""The model's steps in ``get_outputs`` order (model.py), timed in the breakdown pass."""
+
+
+def load(config: Path):
+    """The run's pipeline at its last checkpoint. ns-train writes a relative ``output_dir`` (``outputs``), which
+    ``ns-eval`` reads from the folder training ran in; here a run whose checkpoints are not there is found beside its
+    config (``<output_dir>/<experiment>/<method>/<timestamp>/config.yml``), from any folder."""
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    def beside_the_config(cfg):
+        if not cfg.get_checkpoint_dir().is_dir():
+            cfg.output_dir = Path(config).resolve().parents[3]
+        return cfg
+
+    _, pipeline, _, _ = eval_setup(config, test_mode="test", update_config_callback=beside_the_config)
+    return pipeline
+
+
+def frame_camera(pipeline, index: int, width: int):
+    """Test camera ``index`` rescaled so that it is ``width`` pixels wide (the height follows, floored)."""
+    cameras = pipeline.datamanager.eval_dataset.cameras
+    camera = cameras[index : index + 1]  # a new Cameras; rescaling it replaces its tensors, the dataset's stay
+    camera.rescale_output_resolution(width / float(camera.width[0, 0]))
+    return camera
+
+
+def render(model, camera) -> Dict[str, torch.Tensor]:
+    with torch.no_grad():
+        return model.get_outputs_for_camera(camera)
+
+
+@contextmanager
+def timed_steps(model, totals: Dict[str, float]):
+    """Wrap the model's steps (:data:`STEPS`) so that each call adds its wall time to ``totals``."""
+    from poro_nerfstudio import diagnostics
+
+    def wrap(owner, attr: str, key: str):
+        original = getattr(owner, attr)
+
+        def timed(*args, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return original(*args, **kwargs)
+            finally:
+                totals[key] += time.perf_counter() - t0
+
+        setattr(owner, attr, timed)
+        return owner, attr, original
+
+    patched = []
+    for key in STEPS:
+        if key.startswith("field."):
+            patched.append(wrap(model.field, key.split(".")[1], key))
+        elif key.startswith("diagnostics."):
+            patched.append(wrap(diagnostics, key.split(".")[1], key))
+        else:
+            patched.append(wrap(model, key, key))
+    try:
+        yield
+    finally:
+        for owner, attr, original in reversed(patched):
+            if owner is model or owner is model.field:
+                delattr(owner, attr)  # the instance attribute shadowed the class's method
+            else:
+                setattr(owner, attr, original)
+
+
+def measure(model, camera, repeats: int, clock: Callable[[], float] = time.perf_counter) -> Dict[str, object]:
+    """Frame times (one warm-up, then ``repeats``), the step breakdown (``repeats`` more frames) and sample counts."""
+    outputs = render(model, camera)  # warm-up: allocations, the coarse table's cache
+    times: List[float] = []
+    for _ in range(repeats):
+        t0 = clock()
+        outputs = render(model, camera)
+        times.append(clock() - t0)
+    totals: Dict[str, float] = defaultdict(float)
+    with timed_steps(model, totals):
+        t0 = clock()
+        for _ in range(repeats):
+            render(model, camera)
+        wrapped = (clock() - t0) / repeats
+    rays = int(camera.width[0, 0]) * int(camera.height[0, 0])
+    per_ray = lambda key: float(outputs[key].mean()) if key in outputs else None  # noqa: E731
+    return {
+        "times": times, "rays": rays, "wrapped_frame_s": wrapped,
+        "steps": {k: totals[k] / repeats for k in STEPS},
+        "marched_per_ray": per_ray("marched_samples_per_ray"), "evaluated_per_ray": per_ray("samples_per_ray"),
+        "outputs": sorted(outputs),
+    }  # fmt: skip
+
+
+def report(result: Dict[str, object], facts: Dict[str, str], config: Path, camera_note: str) -> str:
+    times = result["times"]
+    median = statistics.median(times)
+    head = markdown_header("One frame of a trained run, as the viewer renders it", facts,
+                           [f"run: {config}", f"camera: {camera_note}",
+                            f"{len(times)} frames after one warm-up; the breakdown from as many more, with timers"])  # fmt: skip
+    frame = markdown_table(
+        ["rays", "median s/frame", "min", "max", "frames/s", "rays/s", "marched/ray", "evaluated/ray"],
+        [[result["rays"], fmt(median, 3), fmt(min(times), 3), fmt(max(times), 3), fmt(1 / median, 2),
+          fmt(result["rays"] / median, 0), fmt(result["marched_per_ray"], 2), fmt(result["evaluated_per_ray"], 2)]],
+    )  # fmt: skip
+    wrapped = result["wrapped_frame_s"]
+    rows = [[k, fmt(v, 4), fmt(100 * v / wrapped, 1)] for k, v in result["steps"].items()]
+    rest = wrapped - sum(result["steps"].values())
+    rows.append(["the rest (chunking, concatenation, ray generation)", fmt(rest, 4), fmt(100 * rest / wrapped, 1)])
+    steps = markdown_table(["step", "s per frame", "% of the frame"], rows)
+    return (f"{head}\n## Frame time\n{frame}\n\n## Where the time goes (frame with timers: {fmt(wrapped, 3)} s)\n"
+            f"{steps}\n\nOutputs: {', '.join(result['outputs'])}\n")  # fmt: skip
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--load-config", type=Path, required=True, help="a trained run's config.yml")
+    parser.add_argument("--width", type=int, default=200, help="frame width in pixels (the camera's aspect kept)")
+    parser.add_argument("--camera", type=int, default=0, help="which test camera")
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--name", required=True, help="result file: render_frame_<name>.md")
+    parser.add_argument("--out-dir", type=Path, default=DEFAULT_RESULTS_DIR)
+    args = parser.parse_args(argv)
+    if args.repeats < 1 or args.width < 1:
+        parser.error("--repeats and --width must be positive")
+    facts = provenance.facts()
+    pipeline = load(args.load_config)
+    camera = frame_camera(pipeline, args.camera, args.width)
+    note = f"test camera {args.camera} at {int(camera.width[0, 0])}x{int(camera.height[0, 0])}"
+    result = measure(pipeline.model, camera, args.repeats)
+    text = report(result, provenance.finish(facts), args.load_config, note)
+    write_text(args.out_dir / f"render_frame_{args.name}.md", text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
