@@ -332,7 +332,7 @@ def write_report(name: str, study: Study, labelled, rows, results: Results, out_
     return [path, *written]
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("study", choices=sorted(STUDIES))
     parser.add_argument("--scenes", nargs="+", default=None,
@@ -349,7 +349,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--runs-dir", type=Path, default=DEFAULT_RUNS_DIR)
     parser.add_argument("--out-dir", type=Path, default=DEFAULT_RESULTS_DIR)
     parser.add_argument("--prefix", default=None, help="output file prefix (default: the study's)")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
     study = STUDIES[args.study]
     args.scenes = args.scenes or list(study.scenes)
     args.points = args.points or study.points
