@@ -136,9 +136,9 @@ def time_interleaved(fns, repeats):
 
 
 def set_coarse_factor(f):
-    """COARSE_FACTOR is read by the coarse table (coarse_table) and by auto_block_steps (marching): set both."""
-    coarse_table.COARSE_FACTOR = f
-    marching.COARSE_FACTOR = f
+    """The marcher picks its coarse factor with ``marching.coarse_factor`` (for its blocks and the grid's coarse
+    table alike): pin it to ``f``."""
+    marching.coarse_factor = lambda grid, delta0: f
 
 
 def with_factor(f, fn):
@@ -222,7 +222,7 @@ def update_table():
     g = occ.OccupancyGrid(box, resolution=RES, levels=1)
     calls = []
     rho = lambda x: calls.append(x.shape[0]) or (x.norm(dim=-1) < 0.5).float()  # noqa: E731
-    fns = [lambda: g.update(0, rho), lambda: g.update(1000, rho), lambda: coarse_table.build_coarse_table(g.binaries, g.resolution)]
+    fns = [lambda: g.update(0, rho), lambda: g.update(1000, rho), lambda: coarse_table.build_coarse_table(g.binaries, g.resolution, 8)]
     res, _ = time_interleaved(fns, 5)
     calls.clear(); g.update(0, rho); warm = sum(calls)
     calls.clear(); g.update(1000, rho); after = sum(calls)

@@ -2,7 +2,7 @@
 
 The marcher's coarse pass (:func:`poro_nerfstudio.marching.march_rays`) asks whether a whole segment of a ray may meet
 an occupied cell. :meth:`poro_nerfstudio.occupancy.OccupancyGrid.segments_may_be_occupied_xyz` answers from the
-table built here: one bool per coarse cell of ``COARSE_FACTOR^3`` fine cells, per level, with a ring of empty
+table built here: one bool per coarse cell of ``F^3`` fine cells (``F`` one of ``COARSE_FACTORS``), per level, with a ring of empty
 padding cells and each entry OR-ed over its 2x2x2 window (so a segment whose ends lie at most one coarse cell apart on
 each axis needs one lookup). The grid owns the table's cache and its meaning; this module only computes it.
 
@@ -14,15 +14,35 @@ full; if it were too empty, samples would be lost, which the marcher's tests aga
 
 from __future__ import annotations
 
+import math
+
 import torch
 from jaxtyping import Bool
 from torch import Tensor
 
-COARSE_FACTOR = 8
-"""Fine cells per coarse cell along each axis, for the marcher's coarse pass. A power of two, so that the coarse
-index of a point, ``floor(fine / 8)``, is computed without rounding and always agrees with its fine index. 8 turns a
-128^3 level into 16^3 coarse cells, one block of ~18 steps of a 512-steps-per-diagonal lattice; on 4096 rays it beat
-4 and 16 on sparse grids (4 pays for more blocks, 16 keeps too many steps near surfaces)."""
+COARSE_FACTORS = (2, 4, 8, 16)
+"""The fine cells per coarse cell along each axis that the marcher may use (:func:`coarse_factor_for`). Powers of
+two, so that the coarse index of a point, ``floor(fine / F)``, is computed without rounding and always agrees with its
+fine index."""
+
+TARGET_BLOCK_STEPS = 18
+"""Lattice steps per coarse cell that :func:`coarse_factor_for` aims at: shorter blocks pay for more coarse lookups,
+longer ones keep too many steps near surfaces. 18 steps was the best block on 4096 rays of sparse 128^3 grids
+(factor 8), and again on the bundled mic run's 64^3 grid (factor 4: the march of a 200x200 view 1.5x faster than
+at 8, whose blocks are 36 steps; docs/performance_notes.md)."""
+
+
+def coarse_factor_for(steps_per_cell: float) -> int:
+    """The factor of :data:`COARSE_FACTORS` whose coarse cell holds closest to :data:`TARGET_BLOCK_STEPS` lattice
+    steps (in ratio), for a lattice of ``steps_per_cell`` steps per fine cell.
+
+    Example: a 3-unit box at 64^3 and ``delta0 = 0.0101`` has 4.64 steps per cell, so 4 (18.6 steps) is chosen over 8
+    (37) and 2 (9.3); at 128^3 (2.32 steps per cell) it is 8.
+    """
+    if not steps_per_cell > 0:
+        raise ValueError(f"steps_per_cell must be > 0, got {steps_per_cell}")
+    return min(COARSE_FACTORS, key=lambda f: abs(math.log(f * steps_per_cell / TARGET_BLOCK_STEPS)))
+
 
 _INNER_MAP_EPS = 1e-3
 """Slack, in coarse cells of the outer level, when an inner level's occupied coarse cells are marked in the outer
@@ -30,10 +50,14 @@ level's coarse table: keeps the table conservative against float rounding of cel
 a cell in float32; being conservative costs nothing but a few extra fine candidates)."""
 
 
-def build_coarse_table(binaries: Bool[Tensor, "levels res res res"], res: int) -> Bool[Tensor, "levels rc1 rc1 rc1"]:
+def build_coarse_table(binaries: Bool[Tensor, "levels res res res"], res: int, factor: int
+                       ) -> Bool[Tensor, "levels rc1 rc1 rc1"]:  # fmt: skip
     """The coarse table of :meth:`poro_nerfstudio.occupancy.OccupancyGrid.coarse_table` (which documents its meaning
-    and caches it) from a grid's ``binaries`` and resolution ``res``."""
-    fac, levels = COARSE_FACTOR, binaries.shape[0]
+    and caches it) from a grid's ``binaries`` and resolution ``res``, ``factor`` (one of :data:`COARSE_FACTORS`) fine
+    cells per coarse cell along each axis."""
+    if factor not in COARSE_FACTORS:
+        raise ValueError(f"factor must be one of {COARSE_FACTORS}, got {factor!r}")
+    fac, levels = factor, binaries.shape[0]
     rc = -(-res // fac)
     device = binaries.device
     padded = torch.zeros(levels, rc + 2, rc + 2, rc + 2, dtype=torch.bool, device=device)
@@ -69,7 +93,7 @@ def build_coarse_table(binaries: Bool[Tensor, "levels res res res"], res: int) -
     )
 
 
-def padded_coarse_index(fine: Tensor, rc: int) -> Tensor:
+def padded_coarse_index(fine: Tensor, rc: int, factor: int) -> Tensor:
     """``floor(fine / F)`` clamped to the padded ring ``[-1, rc]``, plus one (dividing by ``2^n`` is exact)."""
-    coarse = torch.floor(fine.clamp(-COARSE_FACTOR, rc * COARSE_FACTOR) / COARSE_FACTOR)
+    coarse = torch.floor(fine.clamp(-factor, rc * factor) / factor)
     return coarse.long().clamp_(-1, rc) + 1

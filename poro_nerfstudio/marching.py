@@ -25,7 +25,7 @@ import torch
 from jaxtyping import Float, Int
 from torch import Tensor
 
-from poro_nerfstudio.coarse_table import COARSE_FACTOR
+from poro_nerfstudio.coarse_table import coarse_factor_for
 from poro_nerfstudio.geometry import ray_aabb_intersect
 from poro_nerfstudio.lattice import Lattice
 from poro_nerfstudio.occupancy import OccupancyGrid, reference_occupied_point
@@ -121,6 +121,13 @@ def _empty(like: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
     )
 
 
+def coarse_factor(grid: OccupancyGrid, delta0: float) -> int:
+    """Fine cells per coarse cell of the coarse pass: :func:`~poro_nerfstudio.coarse_table.coarse_factor_for` of the
+    lattice steps per level-0 fine cell, ``min_i s_i / (R delta0)``."""
+    size = (grid.aabbs[0, 3:] - grid.aabbs[0, :3]).min().item()
+    return coarse_factor_for(size / grid.resolution / delta0)
+
+
 def auto_block_steps(grid: OccupancyGrid, delta0: float, cone_angle: float) -> int:
     """Lattice steps per coarse block: as many as fit in one level-0 coarse cell (so the 2x2x2 window covers the
     block), capped for cones so that a block's length stays near the coarse cell of the level it is in.
@@ -130,15 +137,16 @@ def auto_block_steps(grid: OccupancyGrid, delta0: float, cone_angle: float) -> i
         B = \\Big\\lfloor \\frac{\\min_i s_i\\, F / R}{\\delta_0} \\Big\\rfloor, \\qquad
         B_{\\text{cone}} = \\Big\\lfloor \\frac{2 F}{\\sqrt{3}\\, R\\, c} \\Big\\rfloor
 
-    with ``s`` the level-0 box size and ``F = COARSE_FACTOR``. The cone cap assumes the origin near the grid
+    with ``s`` the level-0 box size and ``F`` :func:`coarse_factor`. The cone cap assumes the origin near the grid
     centre (a block at distance ``t`` in level ``l`` has length ``~B c t`` against a coarse cell ``2^l`` times the
     level-0 one). ``B`` only sets the speed: a block longer than a coarse cell is kept without a lookup, so
     correctness never depends on it. ``B < 2`` turns the coarse pass off.
     """
+    factor = coarse_factor(grid, delta0)
     size = (grid.aabbs[0, 3:] - grid.aabbs[0, :3]).min().item()
-    block = math.floor(size * COARSE_FACTOR / grid.resolution / delta0)
+    block = math.floor(size * factor / grid.resolution / delta0)
     if cone_angle > 0:
-        block = min(block, math.floor(2 * COARSE_FACTOR / (math.sqrt(3) * grid.resolution * cone_angle)))
+        block = min(block, math.floor(2 * factor / (math.sqrt(3) * grid.resolution * cone_angle)))
     return max(1, min(block, MAX_BLOCK_STEPS))
 
 
@@ -210,8 +218,8 @@ def march_rays(
     float32, which drifts by ~1e-5 relative over 500 steps).
 
     Cost. With a grid, rays are first clipped to its outer box; then a coarse pass checks blocks of
-    ``block_steps`` consecutive steps (default :func:`auto_block_steps`: 18 for a 128^3 grid and 512 steps per
-    diagonal) against :meth:`OccupancyGrid.coarse_table` and drops the blocks that cannot hold an occupied midpoint.
+    ``block_steps`` consecutive steps (default :func:`auto_block_steps`: ~18, one coarse cell of
+    :func:`coarse_factor` fine cells) against :meth:`OccupancyGrid.coarse_table` and drops the blocks that cannot hold an occupied midpoint.
     Only the kept blocks are laid out as [blocks, block_steps] steps and looked up cell by cell. The coarse pass is
     conservative on the float values (:meth:`OccupancyGrid.segments_may_be_occupied_xyz`), so it never changes the
     output; ``coarse=False`` turns it off (every step in the box is a candidate); measured costs are in
@@ -268,6 +276,7 @@ def march_rays(
     else:
         block = block_steps if block_steps is not None else FLAT_BLOCK_STEPS
     use_coarse = grid is not None and coarse and block >= 2
+    factor = coarse_factor(grid, delta0) if use_coarse else None
     block = min(block, max_samples_per_chunk)
 
     blocks_per_ray = torch.div(k_hi - k_lo + block - 1, block, rounding_mode="floor")
@@ -287,7 +296,7 @@ def march_rays(
             k_first = k_start.to(t_min.dtype)
             start = rays.points(ray, lattice.at(params, k_first))
             end = rays.points(ray, lattice.at(params, k_first + count.to(t_min.dtype)))
-            kept = torch.nonzero(grid.segments_may_be_occupied_xyz(start, end))[:, 0]
+            kept = torch.nonzero(grid.segments_may_be_occupied_xyz(start, end, factor))[:, 0]
             ray, k_start, count = ray.index_select(0, kept), k_start.index_select(0, kept), count.index_select(0, kept)
         _emit_blocks(rays, grid, ray, k_start, count, block, out)
     if not out[2]:

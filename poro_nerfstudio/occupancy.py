@@ -18,7 +18,7 @@ Everything here is device-agnostic torch (CPU or CUDA tensors) and runs without 
 from __future__ import annotations
 
 import math
-from typing import List, Optional, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import torch
 from jaxtyping import Bool, Float
@@ -90,7 +90,7 @@ class OccupancyGrid(nn.Module):
         self.register_buffer("occupancy", torch.zeros(levels, resolution, resolution, resolution))
         self.register_buffer("binaries", torch.ones(levels, resolution, resolution, resolution, dtype=torch.bool))
         self.register_buffer("visible", torch.ones(levels, resolution, resolution, resolution, dtype=torch.bool))
-        self._coarse_cache: Optional[Tuple[Tensor, int, Tensor]] = None
+        self._coarse_cache: Dict[int, Tuple[Tensor, int, Tensor]] = {}  # factor -> (binaries, version, table)
 
     def extra_repr(self) -> str:
         return f"resolution={self.resolution}, levels={self.levels}"
@@ -196,30 +196,34 @@ class OccupancyGrid(nn.Module):
         return self.visible.float().mean().item()
 
     # -- coarse table for the marcher ----------------------------------------------------------------------------------
-    def coarse_table(self) -> Bool[Tensor, "levels rc1 rc1 rc1"]:
+    def coarse_table(self, factor: int = 8) -> Bool[Tensor, "levels rc1 rc1 rc1"]:
         """A conservative coarse copy of ``binaries``: ``table[l, i, j, k]`` is False only when every point of level
         ``l``'s box within coarse cells ``[i-1, i] x [j-1, j] x [k-1, k]`` is empty (index shifted by one for a ring of
         empty padding cells outside the box).
 
-        Coarse cells hold ``COARSE_FACTOR^3`` fine cells; a coarse cell of level ``l`` counts the inner levels'
+        Coarse cells hold ``factor^3`` fine cells (``factor`` one of
+        :data:`~poro_nerfstudio.coarse_table.COARSE_FACTORS`); a coarse cell of level ``l`` counts the inner levels'
         occupancy inside it (a point there uses the inner level), so one lookup at the outer level of a segment's
         two ends covers the whole segment. The 2x2x2 window covers any segment whose ends lie at most one coarse cell
-        apart on each axis. Cached until ``binaries`` changes (in place or replaced).
+        apart on each axis. Cached per factor until ``binaries`` changes (in place or replaced).
         """
         binaries = self.binaries
         try:
             version = binaries._version
         except RuntimeError:  # an inference-mode tensor has no version counter: rebuild each time
             version = -1
-        cache = self._coarse_cache
+        cache = self._coarse_cache.get(factor)
         if cache is not None and version >= 0 and cache[0] is binaries and cache[1] == version:
             return cache[2]
-        table = build_coarse_table(self.binaries, self.resolution)
-        self._coarse_cache = (binaries, version, table) if version >= 0 else None
+        table = build_coarse_table(self.binaries, self.resolution, factor)
+        if version >= 0:
+            self._coarse_cache[factor] = (binaries, version, table)
+        else:
+            self._coarse_cache.pop(factor, None)
         return table
 
     def segments_may_be_occupied_xyz(
-        self, start: Tuple[Tensor, Tensor, Tensor], end: Tuple[Tensor, Tensor, Tensor]
+        self, start: Tuple[Tensor, Tensor, Tensor], end: Tuple[Tensor, Tensor, Tensor], factor: int = 8
     ) -> Bool[Tensor, "*shape"]:
         """Conservative test: False only if no point of the segment ``[start, end]`` is in an occupied cell.
 
@@ -228,18 +232,20 @@ class OccupancyGrid(nn.Module):
 
         Exact on the float values the fine lookup sees, for points ``o + t d`` of one ray with ``t`` between the ends'
         (the marcher's case): each coordinate, and each step of the lookup, is monotone in ``t``, so such a point's
-        fine coordinates lie between the ends', and its coarse index is ``floor(fine / COARSE_FACTOR)`` exactly.
+        fine coordinates lie between the ends', and its coarse index is ``floor(fine / factor)`` exactly.
         Segments whose ends are more than one coarse cell apart on some axis are kept (True) without a lookup.
+        ``factor``: the coarse table's (:meth:`coarse_table`); any gives a conservative answer, the marcher picks
+        the one that fits its blocks.
         """
         ca, cb = self._centred(start), self._centred(end)
         la, _ = self._level_of(ca)
         lb, _ = self._level_of(cb)
         # Both ends at the outer level of the two: the segment lies in that level's (convex) box or leaves all.
         level = None if la is None else torch.maximum(la, lb)
-        table = self.coarse_table()
+        table = self.coarse_table(factor)
         side = table.shape[-1]  # coarse cells per side + 1: the padded ring, less one for the 2x2x2 window
-        ia = [padded_coarse_index(f, side - 1) for f in self._fine_coords(ca, level)]
-        ib = [padded_coarse_index(f, side - 1) for f in self._fine_coords(cb, level)]
+        ia = [padded_coarse_index(f, side - 1, factor) for f in self._fine_coords(ca, level)]
+        ib = [padded_coarse_index(f, side - 1, factor) for f in self._fine_coords(cb, level)]
         wide = ((ia[0] - ib[0]).abs() > 1) | ((ia[1] - ib[1]).abs() > 1) | ((ia[2] - ib[2]).abs() > 1)
         lo = [torch.minimum(u, v).clamp_(max=side - 1) for u, v in zip(ia, ib)]
         flat = (lo[0] * side + lo[1]) * side + lo[2]

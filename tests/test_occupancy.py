@@ -17,6 +17,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from poro_nerfstudio import marching
+from poro_nerfstudio.coarse_table import COARSE_FACTORS, coarse_factor_for
 from poro_nerfstudio.geometry import ray_aabb_intersect
 from poro_nerfstudio.marching import march_rays, reference_march_rays
 from poro_nerfstudio.occupancy import OccupancyGrid, reference_occupied
@@ -295,15 +296,18 @@ def test_shell_march_matches_reference_random_rays(levels, res, cone_angle, shel
         assert_same_samples(out, fast, exact=True)
 
 
+@pytest.mark.parametrize("factor", COARSE_FACTORS)
 @pytest.mark.parametrize("levels,res", [(1, 64), (1, 44), (2, 48), (3, 32)])
-def test_coarse_pass_changes_nothing_on_adversarial_rays(levels, res, monkeypatch):
-    """The coarse pass is conservative: rays on cell / coarse boundaries, through the centre, grazing, or with
-    near-zero direction components get the same samples with and without it, and as the reference."""
+def test_coarse_pass_changes_nothing_on_adversarial_rays(levels, res, factor, monkeypatch):
+    """The coarse pass is conservative at every coarse factor: rays on cell / coarse boundaries, through the centre,
+    grazing, or with near-zero direction components get the same samples with and without it, and as the
+    reference."""
+    monkeypatch.setattr(marching, "coarse_factor", lambda grid, delta0: factor)
     grid = random_sparse_grid(res, levels, seed=7)
     verdicts = []
     real = OccupancyGrid.segments_may_be_occupied_xyz
     monkeypatch.setattr(OccupancyGrid, "segments_may_be_occupied_xyz",
-                        lambda self, a, b: verdicts.append(real(self, a, b)) or verdicts[-1])
+                        lambda self, a, b, f=8: verdicts.append(real(self, a, b, f)) or verdicts[-1])
     rays_o, rays_d = adversarial_rays(grid)
     t_min, t_max = bounds(grid, rays_o, rays_d)
     delta0 = 0.013
@@ -315,7 +319,19 @@ def test_coarse_pass_changes_nothing_on_adversarial_rays(levels, res, monkeypatc
         out = march_rays(rays_o, rays_d, t_min, t_max, delta0, grid=grid, block_steps=block_steps)
         assert_same_samples(out, base, exact=True)
     dropped = (~torch.cat(verdicts)).float().mean().item()
-    assert 0.02 < dropped < 0.98  # the coarse pass did drop blocks (and kept some): the comparison has teeth
+    if factor < 16:  # at 16, these grids' coarse cells (16^3 of 32-64^3 fine cells) are nearly all occupied
+        assert 0.02 < dropped < 0.98  # the coarse pass did drop blocks (and kept some): the comparison has teeth
+
+
+def test_coarse_factor_aims_at_18_steps_per_coarse_cell():
+    assert coarse_factor_for(3 / 64 / 0.0101) == 4  # the Blender box at the default 64^3 grid: 18.6 steps, not 37
+    assert coarse_factor_for(3 / 128 / 0.0101) == 8  # at 128^3: 18.6 steps
+    assert coarse_factor_for(0.1) == 16 and coarse_factor_for(100.0) == 2  # the ends of the range
+    grid = OccupancyGrid(torch.tensor([-1.5, -1.5, -1.5, 1.5, 1.5, 1.5]), resolution=64)
+    assert marching.coarse_factor(grid, 3 * math.sqrt(3) / 512) == 4
+    assert marching.auto_block_steps(grid, 3 * math.sqrt(3) / 512, 0.0) == 18
+    with pytest.raises(ValueError, match="steps_per_cell"):
+        coarse_factor_for(0.0)
 
 
 def test_occupied_matches_reference_including_level_faces():
@@ -445,8 +461,8 @@ def test_march_invariants(seed, levels, res, cone_angle, delta0):
 
 @HYPO
 @given(seed=st.integers(0, 10_000), levels=st.integers(1, 3), res=st.sampled_from([40, 48, 64]),
-       length=st.floats(0.0, 3.0))
-def test_coarse_segment_test_is_conservative(seed, levels, res, length):
+       length=st.floats(0.0, 3.0), factor=st.sampled_from(COARSE_FACTORS))
+def test_coarse_segment_test_is_conservative(seed, levels, res, length, factor):
     """Any occupied point o + t d with t between a segment's ends is caught by the coarse test (including segments
     much longer than a coarse cell, and ones leaving the grid)."""
     grid = shared_sparse_grid(res, levels, seed % 4)
@@ -458,7 +474,8 @@ def test_coarse_segment_test_is_conservative(seed, levels, res, length):
     o[:8, 1] = 0.0  # on a coarse boundary plane
     t_a = torch.rand(n, generator=gen, dtype=F64)
     t_b = t_a + length * torch.rand(n, generator=gen, dtype=F64)
-    may = grid.segments_may_be_occupied_xyz((o + t_a[:, None] * d).unbind(-1), (o + t_b[:, None] * d).unbind(-1))
+    may = grid.segments_may_be_occupied_xyz((o + t_a[:, None] * d).unbind(-1), (o + t_b[:, None] * d).unbind(-1),
+                                            factor)  # fmt: skip
     frac = torch.linspace(0, 1, 257, dtype=F64)
     t = t_a[:, None] + (t_b - t_a)[:, None] * frac  # [n, 257], within [t_a, t_b] up to rounding
     t = torch.minimum(torch.maximum(t, t_a[:, None]), t_b[:, None])
