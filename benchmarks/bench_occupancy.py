@@ -138,7 +138,7 @@ def time_interleaved(fns, repeats):
 def set_coarse_factor(f):
     """The marcher picks its coarse factor with ``marching.coarse_factor`` (for its blocks and the grid's coarse
     table alike): pin it to ``f``."""
-    marching.coarse_factor = lambda grid, delta0: f
+    marching.coarse_factor = lambda grid, delta0, cone_angle=0.0: f
 
 
 def with_factor(f, fn):

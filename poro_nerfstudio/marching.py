@@ -121,9 +121,18 @@ def _empty(like: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
     )
 
 
-def coarse_factor(grid: OccupancyGrid, delta0: float) -> int:
-    """Fine cells per coarse cell of the coarse pass: :func:`~poro_nerfstudio.coarse_table.coarse_factor_for` of the
-    lattice steps per level-0 fine cell, ``min_i s_i / (R delta0)``."""
+CONE_COARSE_FACTOR = 8
+"""The coarse factor with cone steps. There the block is capped by the cone (:func:`auto_block_steps`), to 4 steps on
+horns at 8 and 2 at 4, and 8 marched faster than 4 (horns' 120 s run: a 200-px view 227-256 against 307-349 ms, 4096
+training rays 29-31 against 35-40 ms; docs/performance_notes.md). Larger factors are not measured."""
+
+
+def coarse_factor(grid: OccupancyGrid, delta0: float, cone_angle: float = 0.0) -> int:
+    """Fine cells per coarse cell of the coarse pass: with uniform steps,
+    :func:`~poro_nerfstudio.coarse_table.coarse_factor_for` of the lattice steps per level-0 fine cell,
+    ``min_i s_i / (R delta0)``; with cone steps, :data:`CONE_COARSE_FACTOR`."""
+    if cone_angle > 0:
+        return CONE_COARSE_FACTOR
     size = (grid.aabbs[0, 3:] - grid.aabbs[0, :3]).min().item()
     return coarse_factor_for(size / grid.resolution / delta0)
 
@@ -142,7 +151,7 @@ def auto_block_steps(grid: OccupancyGrid, delta0: float, cone_angle: float) -> i
     level-0 one). ``B`` only sets the speed: a block longer than a coarse cell is kept without a lookup, so
     correctness never depends on it. ``B < 2`` turns the coarse pass off.
     """
-    factor = coarse_factor(grid, delta0)
+    factor = coarse_factor(grid, delta0, cone_angle)
     size = (grid.aabbs[0, 3:] - grid.aabbs[0, :3]).min().item()
     block = math.floor(size * factor / grid.resolution / delta0)
     if cone_angle > 0:
@@ -219,7 +228,8 @@ def march_rays(
 
     Cost. With a grid, rays are first clipped to its outer box; then a coarse pass checks blocks of
     ``block_steps`` consecutive steps (default :func:`auto_block_steps`: ~18, one coarse cell of
-    :func:`coarse_factor` fine cells) against :meth:`OccupancyGrid.coarse_table` and drops the blocks that cannot hold an occupied midpoint.
+    :func:`coarse_factor` fine cells) against :meth:`OccupancyGrid.coarse_table` and drops the blocks that cannot
+    hold an occupied midpoint.
     Only the kept blocks are laid out as [blocks, block_steps] steps and looked up cell by cell. The coarse pass is
     conservative on the float values (:meth:`OccupancyGrid.segments_may_be_occupied_xyz`), so it never changes the
     output; ``coarse=False`` turns it off (every step in the box is a candidate); measured costs are in
@@ -276,7 +286,7 @@ def march_rays(
     else:
         block = block_steps if block_steps is not None else FLAT_BLOCK_STEPS
     use_coarse = grid is not None and coarse and block >= 2
-    factor = coarse_factor(grid, delta0) if use_coarse else None
+    factor = coarse_factor(grid, delta0, cone_angle) if use_coarse else None
     block = min(block, max_samples_per_chunk)
 
     blocks_per_ray = torch.div(k_hi - k_lo + block - 1, block, rounding_mode="floor")

@@ -302,7 +302,7 @@ def test_coarse_pass_changes_nothing_on_adversarial_rays(levels, res, factor, mo
     """The coarse pass is conservative at every coarse factor: rays on cell / coarse boundaries, through the centre,
     grazing, or with near-zero direction components get the same samples with and without it, and as the
     reference."""
-    monkeypatch.setattr(marching, "coarse_factor", lambda grid, delta0: factor)
+    monkeypatch.setattr(marching, "coarse_factor", lambda grid, delta0, cone_angle=0.0: factor)
     grid = random_sparse_grid(res, levels, seed=7)
     verdicts = []
     real = OccupancyGrid.segments_may_be_occupied_xyz
@@ -330,6 +330,7 @@ def test_coarse_factor_aims_at_18_steps_per_coarse_cell():
     grid = OccupancyGrid(torch.tensor([-1.5, -1.5, -1.5, 1.5, 1.5, 1.5]), resolution=64)
     assert marching.coarse_factor(grid, 3 * math.sqrt(3) / 512) == 4
     assert marching.auto_block_steps(grid, 3 * math.sqrt(3) / 512, 0.0) == 18
+    assert marching.coarse_factor(grid, 3 * math.sqrt(3) / 512, 1 / 32) == marching.CONE_COARSE_FACTOR == 8
     with pytest.raises(ValueError, match="steps_per_cell"):
         coarse_factor_for(0.0)
 
