@@ -2,9 +2,10 @@
 
 The marcher's coarse pass (:func:`poro_nerfstudio.marching.march_rays`) asks whether a whole segment of a ray may meet
 an occupied cell. :meth:`poro_nerfstudio.occupancy.OccupancyGrid.segments_may_be_occupied_xyz` answers from the
-table built here: one bool per coarse cell of ``F^3`` fine cells (``F`` one of ``COARSE_FACTORS``), per level, with a ring of empty
-padding cells and each entry OR-ed over its 2x2x2 window (so a segment whose ends lie at most one coarse cell apart on
-each axis needs one lookup). The grid owns the table's cache and its meaning; this module only computes it.
+table built here: one bool per coarse cell of ``F^3`` fine cells (``F`` one of ``COARSE_FACTORS``), per level, with a
+ring of empty padding cells and each entry OR-ed over its 2x2x2 window (so a segment whose ends lie at most one coarse
+cell apart on each axis needs one lookup). The grid owns the table's cache and its meaning; this module computes it
+and the factor that fits a lattice (:func:`coarse_factor_for`).
 
 Where it breaks: the table is conservative, never exact. An inner level's occupied coarse cells are marked in the
 outer level's table with ``_INNER_MAP_EPS`` of slack, and the fine cells next to the inner box are not counted for the
