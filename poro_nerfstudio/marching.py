@@ -137,7 +137,7 @@ def coarse_factor(grid: OccupancyGrid, delta0: float, cone_angle: float = 0.0) -
     return coarse_factor_for(size / grid.resolution / delta0)
 
 
-def auto_block_steps(grid: OccupancyGrid, delta0: float, cone_angle: float) -> int:
+def auto_block_steps(grid: OccupancyGrid, delta0: float, cone_angle: float, factor: Optional[int] = None) -> int:
     """Lattice steps per coarse block: as many as fit in one level-0 coarse cell (so the 2x2x2 window covers the
     block), capped for cones so that a block's length stays near the coarse cell of the level it is in.
 
@@ -149,9 +149,11 @@ def auto_block_steps(grid: OccupancyGrid, delta0: float, cone_angle: float) -> i
     with ``s`` the level-0 box size and ``F`` :func:`coarse_factor`. The cone cap assumes the origin near the grid
     centre (a block at distance ``t`` in level ``l`` has length ``~B c t`` against a coarse cell ``2^l`` times the
     level-0 one). ``B`` only sets the speed: a block longer than a coarse cell is kept without a lookup, so
-    correctness never depends on it. ``B < 2`` turns the coarse pass off.
+    correctness never depends on it. ``B < 2`` turns the coarse pass off. ``factor``: :func:`coarse_factor`'s, when
+    the caller has it already.
     """
-    factor = coarse_factor(grid, delta0, cone_angle)
+    if factor is None:
+        factor = coarse_factor(grid, delta0, cone_angle)
     size = (grid.aabbs[0, 3:] - grid.aabbs[0, :3]).min().item()
     block = math.floor(size * factor / grid.resolution / delta0)
     if cone_angle > 0:
@@ -281,12 +283,12 @@ def march_rays(
                       shell_start if shell_cone_angle > 0 else None, float(shell_cone_angle))
     k_lo, k_hi = _step_range(rays_o, rays_d, t_min, t_max, valid, lattice, grid)
 
+    factor = coarse_factor(grid, delta0, cone_angle) if grid is not None else None
     if grid is not None:
-        block = block_steps if block_steps is not None else auto_block_steps(grid, delta0, cone_angle)
+        block = block_steps if block_steps is not None else auto_block_steps(grid, delta0, cone_angle, factor)
     else:
         block = block_steps if block_steps is not None else FLAT_BLOCK_STEPS
     use_coarse = grid is not None and coarse and block >= 2
-    factor = coarse_factor(grid, delta0, cone_angle) if use_coarse else None
     block = min(block, max_samples_per_chunk)
 
     blocks_per_ray = torch.div(k_hi - k_lo + block - 1, block, rounding_mode="floor")
