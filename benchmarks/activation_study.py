@@ -66,13 +66,10 @@ def variants_args(study: str, scene: str, seed: int, only: Optional[Sequence[int
 
 def mesh_runs(runs_dir: Path, data_root: Path) -> List[Tuple[str, Path]]:
     """(result name, harness run folder) for each run of :data:`MESHES`, from the study's own run ids."""
-    from benchmarks.variants import ACTIVATION_VARIANTS, STUDIES, specs_for
+    from benchmarks.variants import ACTIVATION_VARIANTS, STUDIES, default_specs
 
     scene, seed, indexes = MESHES
-    study = STUDIES["activation"]
-    ns = argparse.Namespace(scenes=[scene], points=study.points, data_root=data_root, eval_views=None,
-                            rays_per_batch=None, seed=seed, device="cpu")  # fmt: skip
-    specs = dict(specs_for(study, ns))
+    specs = dict(default_specs(STUDIES["activation"], scene, seed, data_root))
     out = []
     for i in indexes:
         label, overrides = ACTIVATION_VARIANTS[i]

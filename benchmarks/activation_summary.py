@@ -65,7 +65,7 @@ def failed_runs(md: Path) -> Dict[str, str]:
 def collect(results_dir: Path, data_root: Path) -> List[Dict[str, Any]]:
     """One record per run found: scene, precision, seed, variant label (without the " , bf16" suffix), activation,
     lr, its rows by point, and the failure message if it failed."""
-    from benchmarks.variants import STUDIES, specs_for
+    from benchmarks.variants import STUDIES, default_specs
 
     meshes = {}
     for path in results_dir.glob("mesh_iou_*.json"):
@@ -77,9 +77,7 @@ def collect(results_dir: Path, data_root: Path) -> List[Dict[str, Any]]:
         if m is None:
             continue
         study = STUDIES["activation_bf16" if m["bf16"] else "activation"]
-        args = argparse.Namespace(scenes=[m["scene"]], points=study.points, data_root=data_root, eval_views=None,
-                                  rays_per_batch=None, device="cpu", seed=int(m["seed"]))  # fmt: skip
-        label_of = {spec.run_id: label for label, spec in specs_for(study, args)}
+        label_of = {spec.run_id: label for label, spec in default_specs(study, m["scene"], int(m["seed"]), data_root)}
         rows = read_csv(csv_path)
         failures = failed_runs(csv_path.with_suffix(".md"))
         by_run: Dict[str, List[Dict[str, Any]]] = {}

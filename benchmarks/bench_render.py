@@ -24,7 +24,7 @@ import time
 from collections import defaultdict
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Callable, Dict, List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence
 
 import torch
 
@@ -102,20 +102,20 @@ def timed_steps(model, totals: Dict[str, float]):
                 setattr(owner, attr, original)
 
 
-def measure(model, camera, repeats: int, clock: Callable[[], float] = time.perf_counter) -> Dict[str, object]:
+def measure(model, camera, repeats: int) -> Dict[str, object]:
     """Frame times (one warm-up, then ``repeats``), the step breakdown (``repeats`` more frames) and sample counts."""
     outputs = render(model, camera)  # warm-up: allocations, the coarse table's cache
     times: List[float] = []
     for _ in range(repeats):
-        t0 = clock()
+        t0 = time.perf_counter()
         outputs = render(model, camera)
-        times.append(clock() - t0)
+        times.append(time.perf_counter() - t0)
     totals: Dict[str, float] = defaultdict(float)
     with timed_steps(model, totals):
-        t0 = clock()
+        t0 = time.perf_counter()
         for _ in range(repeats):
             render(model, camera)
-        wrapped = (clock() - t0) / repeats
+        wrapped = (time.perf_counter() - t0) / repeats
     rays = int(camera.width[0, 0]) * int(camera.height[0, 0])
     per_ray = lambda key: float(outputs[key].mean()) if key in outputs else None  # noqa: E731
     return {

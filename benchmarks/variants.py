@@ -255,6 +255,13 @@ def specs_for(study: Study, args: argparse.Namespace) -> List[Tuple[str, RunSpec
         for label, overrides in study.variants
     ]  # fmt: skip
 
+def default_specs(study: Study, scene: str, seed: int, data_root: Path) -> List[Tuple[str, RunSpec]]:
+    """:func:`specs_for` one scene and seed at the study's own points, views and batch on the CPU: the runs that
+    ``variants STUDY --scenes SCENE --seed SEED`` trains (their run ids find them in a runs folder)."""
+    args = argparse.Namespace(scenes=[scene], points=study.points, data_root=data_root, eval_views=None,
+                              rays_per_batch=None, seed=seed, device="cpu")  # fmt: skip
+    return specs_for(study, args)
+
 
 def _trained(runs_dir: Path, spec: RunSpec) -> bool:
     """Whether ``spec``'s run has every point already (so reporting it trains nothing)."""
