@@ -13,18 +13,26 @@ Run (from the repo root, under the lock)::
         --load-config outputs/mic/poro-nerfacto/main/config.yml --width 200 --name mic_200
 
 Writes ``benchmarks/results/render_frame_<name>.md`` (``--out-dir``), headed by the command that made it.
+
+``--viewer-state low_move`` renders each frame on a thread of nerfstudio's ``RenderStateMachine`` class in that state,
+as the viewer's render thread is while the camera moves (:mod:`poro_nerfstudio.viewer_frame`: the model's coarser
+preview), and adds the preview's PSNR against the exact frame. nerfstudio's line tracer (``SetTrace``, its render
+interrupt) is not installed: its cost is the browser test's to measure.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import statistics
 import sys
+import threading
 import time
 from collections import defaultdict
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from types import SimpleNamespace
+from typing import Callable, Dict, List, Optional, Sequence, TypeVar
 
 import torch
 
@@ -66,6 +74,37 @@ def render(model, camera) -> Dict[str, torch.Tensor]:
         return model.get_outputs_for_camera(camera)
 
 
+T = TypeVar("T")
+
+
+def on_viewer_thread(fn: Callable[[], T], state: str, output: str = "rgb", split: Optional[str] = None,
+                     panel: bool = True) -> T:  # fmt: skip
+    """``fn()`` called on a thread of nerfstudio's ``RenderStateMachine`` class in ``state`` (built without a viewer:
+    the attributes :mod:`poro_nerfstudio.viewer_frame` reads are set by hand), showing ``output`` (and ``split`` in
+    the split view); ``panel=False`` leaves those attributes out. ``fn``'s exception is re-raised here."""
+    from nerfstudio.viewer.render_state_machine import RenderStateMachine
+
+    thread = RenderStateMachine.__new__(RenderStateMachine)
+    threading.Thread.__init__(thread, daemon=True)
+    thread.state = state
+    control_panel = SimpleNamespace(output_render=output, split=split is not None, split_output_render=split)
+    thread.viewer = SimpleNamespace(control_panel=control_panel) if panel else SimpleNamespace()
+    result: Dict[str, object] = {}
+
+    def run() -> None:
+        try:
+            result["value"] = fn()
+        except BaseException as error:  # noqa: BLE001 - re-raised on the caller's thread
+            result["error"] = error
+
+    thread.run = run
+    thread.start()
+    thread.join()
+    if "error" in result:
+        raise result["error"]
+    return result["value"]
+
+
 @contextmanager
 def timed_steps(model, totals: Dict[str, float]):
     """Wrap the model's steps (:data:`STEPS`) so that each call adds its wall time to ``totals``."""
@@ -102,8 +141,24 @@ def timed_steps(model, totals: Dict[str, float]):
                 setattr(owner, attr, original)
 
 
-def measure(model, camera, repeats: int) -> Dict[str, object]:
-    """Frame times (one warm-up, then ``repeats``), the step breakdown (``repeats`` more frames) and sample counts."""
+def measure(model, camera, repeats: int, viewer_state: Optional[str] = None) -> Dict[str, object]:
+    """Frame times (one warm-up, then ``repeats``), the step breakdown (``repeats`` more frames) and sample counts;
+    with ``viewer_state``, every frame rendered on one thread standing for the viewer's render thread in that state
+    (one thread for all of them, as the viewer's lives for the session: a thread per frame would time the start of a
+    new OpenMP team each frame), and its PSNR against the exact frame."""
+    if viewer_state is None:
+        result = _measure(model, camera, repeats)
+        del result["last_rgb"]
+        return result
+    result = on_viewer_thread(lambda: _measure(model, camera, repeats), viewer_state)
+    preview = result.pop("last_rgb")
+    mse = float(((preview - render(model, camera)["rgb"]) ** 2).mean())
+    result["viewer_state"] = viewer_state
+    result["psnr_vs_exact"] = float("inf") if mse == 0 else -10.0 * math.log10(mse)
+    return result
+
+
+def _measure(model, camera, repeats: int) -> Dict[str, object]:
     outputs = render(model, camera)  # warm-up: allocations, the coarse table's cache
     times: List[float] = []
     for _ in range(repeats):
@@ -122,7 +177,7 @@ def measure(model, camera, repeats: int) -> Dict[str, object]:
         "times": times, "rays": rays, "wrapped_frame_s": wrapped,
         "steps": {k: totals[k] / repeats for k in STEPS},
         "marched_per_ray": per_ray("marched_samples_per_ray"), "evaluated_per_ray": per_ray("samples_per_ray"),
-        "outputs": sorted(outputs),
+        "outputs": sorted(outputs), "viewer_state": None, "psnr_vs_exact": None, "last_rgb": outputs["rgb"],
     }  # fmt: skip
 
 
@@ -142,27 +197,39 @@ def report(result: Dict[str, object], facts: Dict[str, str], config: Path, camer
     rest = wrapped - sum(result["steps"].values())
     rows.append(["the rest (chunking, concatenation, ray generation)", fmt(rest, 4), fmt(100 * rest / wrapped, 1)])
     steps = markdown_table(["step", "s per frame", "% of the frame"], rows)
+    if result.get("viewer_state"):
+        frame += (f"\n\nRendered as the viewer's render thread in state `{result['viewer_state']}`; PSNR of its rgb "
+                  f"against the exact frame: {fmt(result['psnr_vs_exact'], 2)} dB.")  # fmt: skip
     return (f"{head}\n## Frame time\n{frame}\n\n## Where the time goes (frame with timers: {fmt(wrapped, 3)} s)\n"
             f"{steps}\n\nOutputs: {', '.join(result['outputs'])}\n")  # fmt: skip
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--load-config", type=Path, required=True, help="a trained run's config.yml")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--load-config", type=Path, help="a trained run's config.yml (ns-train)")
+    source.add_argument("--run-dir", type=Path, help="a run of the benchmark harness (benchmarks.runs)")
     parser.add_argument("--width", type=int, default=200, help="frame width in pixels (the camera's aspect kept)")
     parser.add_argument("--camera", type=int, default=0, help="which test camera")
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--name", required=True, help="result file: render_frame_<name>.md")
     parser.add_argument("--out-dir", type=Path, default=DEFAULT_RESULTS_DIR)
+    parser.add_argument("--viewer-state", choices=("low_move", "low_static", "high"), default=None,
+                        help="render as the viewer's render thread in this state (low_move: while the camera moves)")
     args = parser.parse_args(argv)
     if args.repeats < 1 or args.width < 1:
         parser.error("--repeats and --width must be positive")
     facts = provenance.facts()
-    pipeline = load(args.load_config)
+    if args.run_dir is not None:
+        from benchmarks.runs import load_trained
+
+        pipeline = load_trained(args.run_dir)[0]
+    else:
+        pipeline = load(args.load_config)
     camera = frame_camera(pipeline, args.camera, args.width)
     note = f"test camera {args.camera} at {int(camera.width[0, 0])}x{int(camera.height[0, 0])}"
-    result = measure(pipeline.model, camera, args.repeats)
-    text = report(result, provenance.finish(facts), args.load_config, note)
+    result = measure(pipeline.model, camera, args.repeats, args.viewer_state)
+    text = report(result, provenance.finish(facts), args.load_config or args.run_dir, note)
     write_text(args.out_dir / f"render_frame_{args.name}.md", text)
     print(text)
     return 0

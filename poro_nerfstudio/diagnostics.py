@@ -56,7 +56,8 @@ def sample_counts(
 
 
 def export_outputs(
-    field: nn.Module, kept: PackedSamples, weights: Tensor, accumulation: Tensor, t_far: Tensor, normals_step: float
+    field: nn.Module, kept: PackedSamples, weights: Tensor, accumulation: Tensor, t_far: Tensor, normals_step: float,
+    with_normals: bool = True,
 ) -> Dict[str, Tensor]:
     """The outputs only exports and displays read (never in training): "normals", the logit's outward gradient at
     each ray's expected termination point (:mod:`poro_nerfstudio.normals`; central differences of ``normals_step``
@@ -64,7 +65,9 @@ def export_outputs(
     [num_rays] (:func:`poro_nerfstudio.compositing.expected_depth_with_background`).
 
     ``field`` is the model's :class:`poro_nerfstudio.field.PoroField` (its ``logits`` and ``logit_gradients``),
-    ``kept`` the composited samples and ``weights``, ``accumulation`` their composite.
+    ``kept`` the composited samples and ``weights``, ``accumulation`` their composite. ``with_normals=False`` skips
+    the normals' field evaluations (most of this function's cost) and fills "normals" with NaN, so that the keys stay
+    the same: for viewer frames that do not display them (:mod:`poro_nerfstudio.viewer_frame`).
     """
     with torch.no_grad():
         packed = dict(ray_indices=kept.ray_indices, num_rays=kept.num_rays)
@@ -74,6 +77,8 @@ def export_outputs(
         gradients = lambda x: normals.central_difference_gradients(field.logits, x, normals_step)  # noqa: E731
     else:
         gradients = field.logit_gradients
+    if not with_normals:
+        return {"normals": torch.full_like(kept.rays_o, float("nan")), "depth_with_background": depth_bg}
     return {
         "normals": normals.surface_normals(gradients, kept.rays_o, kept.rays_d, depth, accumulation),
         "depth_with_background": depth_bg,

@@ -16,7 +16,9 @@ One training step, for a batch of rays:
 
 from __future__ import annotations
 
-from typing import Dict, List, Tuple
+import threading
+from dataclasses import dataclass
+from typing import Dict, List, Optional, Tuple
 
 import torch
 from jaxtyping import Float
@@ -24,6 +26,7 @@ from torch import Tensor
 from torch.nn import Parameter
 
 from nerfstudio.cameras.camera_optimizers import CameraOptimizerConfig
+from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.cameras.rays import RayBundle
 from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttributes, TrainingCallbackLocation
 from nerfstudio.models.base_model import Model
@@ -41,8 +44,22 @@ from poro_nerfstudio.occupancy import OccupancyGrid
 from poro_nerfstudio.packed_samples import PackedSamples
 from poro_nerfstudio.sample_selection import select_and_evaluate, select_samples, thin_samples
 from poro_nerfstudio.transmittance import weights_from_logits_packed
+from poro_nerfstudio.viewer_frame import current_viewer_frame
 
 DEFAULT_NEAR_PLANE = 0.05  # world units: the floor of the near plane, nerfacto's value
+
+
+@dataclass(frozen=True)
+class _Preview:
+    """How a viewer's moving frame is rendered (``PoroNerfactoModel.get_outputs_for_camera``)."""
+
+    step_scale: float
+    """The march's step and cone angles are this many times the exact render's."""
+    normals: bool
+    """Whether to compute the "normals" output (it is shown)."""
+
+
+_PREVIEW = threading.local()  # .settings: the _Preview of the frame this thread renders, or None (exact)
 
 
 class PoroNerfactoModel(Model):
@@ -80,6 +97,7 @@ class PoroNerfactoModel(Model):
         self.min_weight = self._per_scene(cfg.min_weight, 0.0, 1e-3)
         self.max_samples_per_ray = self._per_scene(cfg.max_samples_per_ray, 0, 48)
         self.eval_normals = self._per_scene(cfg.eval_normals, True, False)
+        self.viewer_preview_step = self._per_scene(cfg.viewer_preview_step, 2.0, 1.0)
         self.max_res = self._per_scene(cfg.max_res, 1024, 512)
         self.distortion_loss_mult = self._per_scene(cfg.distortion_loss_mult, 0.0, 0.01)
         camera_mode = cfg.camera_optimizer_mode
@@ -233,6 +251,25 @@ class PoroNerfactoModel(Model):
             bg = "black"  # last_sample: replaced by the samples' colours in get_outputs; black for rays with none
         return compositing.get_background_color(bg, (num_rays, 3), device).expand(num_rays, 3)
 
+    def get_outputs_for_camera(self, camera: Cameras, obb_box=None) -> Dict[str, Tensor]:
+        """nerfstudio's whole-image render. A viewer's moving frame (:mod:`poro_nerfstudio.viewer_frame`: the small
+        preview it draws while the camera moves, replaced by the exact frame once it rests) is marched
+        ``viewer_preview_step`` times coarser and computes "normals" only if the viewer shows them; every other
+        caller, and the resting frame, gets the exact render."""
+        frame = current_viewer_frame()
+        if frame is None or not frame.moving or (self.viewer_preview_step == 1.0 and "normals" in frame.shown):
+            return super().get_outputs_for_camera(camera, obb_box=obb_box)
+        _PREVIEW.settings = _Preview(step_scale=self.viewer_preview_step, normals="normals" in frame.shown)
+        try:
+            return super().get_outputs_for_camera(camera, obb_box=obb_box)
+        finally:
+            _PREVIEW.settings = None
+
+    @staticmethod
+    def _preview() -> Optional[_Preview]:
+        """The preview settings of the frame this thread is rendering, or None for an exact render."""
+        return getattr(_PREVIEW, "settings", None)
+
     def get_outputs(self, ray_bundle: RayBundle) -> Dict[str, Tensor | dict]:
         """Render a batch of rays: the steps of the module docstring, one method each."""
         if self.training:
@@ -251,14 +288,20 @@ class PoroNerfactoModel(Model):
         outputs.update(diagnostics.sample_counts(marched, samples, weights, accumulation))
         if not self.training and self.eval_normals:
             t_far, step = self._far_ends(rays_o, rays_d), self.config.normals_step * self.delta0
-            outputs.update(diagnostics.export_outputs(self.field, samples, weights, accumulation.detach(), t_far, step))
+            preview = self._preview()
+            outputs.update(diagnostics.export_outputs(self.field, samples, weights, accumulation.detach(), t_far, step,
+                                                      with_normals=preview is None or preview.normals))  # fmt: skip
         return outputs
 
     @torch.no_grad()
     def _march(self, rays_o: Tensor, rays_d: Tensor) -> PackedSamples:
         """Steps 1-2: the marched samples in occupied cells (jittered in training; in rendering, and in training with
-        ``shell_in_training``, with coarser steps past the field's cube), thinned to the per-ray budget."""
+        ``shell_in_training``, with coarser steps past the field's cube), thinned to the per-ray budget. A viewer's
+        moving frame scales the step and the cone angles by its ``step_scale``; the weights still normalise by
+        ``delta0`` (``tau = (delta / delta0) softplus(a)``), so it is a coarser quadrature of the same field."""
         num_rays = rays_o.shape[0]
+        preview = None if self.training else self._preview()
+        scale = preview.step_scale if preview is not None else 1.0
         t_min, t_max, hit = ray_aabb_intersect(rays_o, rays_d, self.march_aabb)
         t_min = t_min.clamp(min=self.near_plane)
         t_max = torch.where(hit, t_max.clamp(max=self.config.far_plane), t_min)
@@ -268,9 +311,9 @@ class PoroNerfactoModel(Model):
             _, t_exit, in_cube = ray_aabb_intersect(rays_o, rays_d, self.occupancy_grid.aabbs[0])
             shell_start = torch.where(in_cube, t_exit, t_min)
         t_starts, t_ends, ray_indices = march_rays(
-            rays_o, rays_d, t_min, t_max, self.delta0,
+            rays_o, rays_d, t_min, t_max, self.delta0 * scale,
             grid=self.occupancy_grid if self.config.skip_empty_space else None, jitter=jitter,
-            cone_angle=self.cone_angle, shell_start=shell_start, shell_cone_angle=shell,
+            cone_angle=self.cone_angle * scale, shell_start=shell_start, shell_cone_angle=shell * scale,
         )
         marched = PackedSamples(rays_o, rays_d, ray_indices, t_starts, t_ends, t_ends - t_starts)
         thinned = thin_samples(ray_indices, t_starts, t_ends, num_rays, self.max_samples_per_ray, jitter=self.training)

@@ -47,6 +47,7 @@ class PoroNerfactoModelConfig(ModelConfig):
     ``min_weight``                    0                    1e-3                  nerfacc's ``alpha_thre``'s role
     ``max_samples_per_ray``           0 (no budget)        48                    horns: 10 s per step without it
     ``eval_normals`` (exports)        on                   off                   render cost (docs/after_training.md)
+    ``viewer_preview_step``           2                    1 (exact)             docs/after_training.md, Viewer
     ``max_res`` (hash grid)           1024                 512                   dtu_scan65 +2.3 dB, horns +0.1 at 300 s
     ``distortion_loss_mult``          0                    0.01 (nerfacto 0.002) same PSNR, fewer samples, faster renders
     ================================  ===================  ====================  ==========================================
@@ -240,6 +241,12 @@ class PoroNerfactoModelConfig(ModelConfig):
     """Step of the central differences the normals take of the logit, in units of delta0; 0: the exact (autograd)
     gradient of the hash grid, which jumps across its cells. On the bundled mic run, the median angle to the
     rendered depth map's normals was 46 degrees exact, 37 / 31 / 21 / 16 at 0.5 / 1 / 2 / 4 delta0."""
+    viewer_preview_step: Optional[float] = None
+    """In the viewer's moving frames only (the small previews nerfstudio's viewer draws while the camera moves,
+    replaced by the exact frame once it rests; :mod:`poro_nerfstudio.viewer_frame`), march this many times the
+    exact step and cone angles, and skip "normals" unless they are shown. 1: every frame exact. None: 2 for bounded
+    scenes, 1 for unbounded ones. Measured on 200x200 frames (docs/after_training.md, Viewer): at 2, the bundled
+    mic and lego_200 render ~2x faster at ~40 dB against the exact frame; horns ~1.3x at 27 dB."""
     # -- host
     retain_freed_memory: bool = True
     """Keep freed host memory in the process for the next step instead of returning it to the OS (glibc only; see
@@ -338,6 +345,9 @@ class PoroNerfactoModelConfig(ModelConfig):
                 f"--pipeline.model.hash-anneal-start-levels must be between 1 and --pipeline.model.num-levels "
                 f"({self.num_levels}), got {self.hash_anneal_start_levels}."
             )
+        if self.viewer_preview_step is not None and not 1 <= self.viewer_preview_step < math.inf:
+            raise ValueError(f"--pipeline.model.viewer-preview-step must be >= 1 (1: every viewer frame exact), got "
+                             f"{self.viewer_preview_step}.")
         if not self.normals_step >= 0:
             raise ValueError(f"--pipeline.model.normals-step must be >= 0 (0: the exact gradient), got {self.normals_step}.")
         shell, cone = self.shell_cone_angle, self.cone_angle

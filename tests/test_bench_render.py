@@ -53,3 +53,18 @@ def test_report_names_the_frame_and_the_steps():
     text = bench_render.report(result, facts, "cfg.yml", "test camera 0 at 200x200")
     assert "| 40000 | 0.500 | 0.400 | 0.600 | 2.00 | 80000 | 6.40 | 6.10 |" in text
     assert "| the rest (chunking, concatenation, ray generation) | 0.2000 | 40.0 |" in text
+
+
+def test_a_viewer_state_renders_as_the_viewers_thread_and_scores_the_preview():
+    model = make_model(BallField(sharpness=60.0))
+    fill_grid(model, updates=4)
+    model.eval()
+    camera = small_camera(40)
+    moving = bench_render.measure(model, camera, repeats=1, viewer_state="low_move")
+    resting = bench_render.measure(model, camera, repeats=1, viewer_state="high")
+    exact = bench_render.measure(model, camera, repeats=1)
+    assert resting["psnr_vs_exact"] == float("inf") and exact["psnr_vs_exact"] is None
+    assert 20 < moving["psnr_vs_exact"] < float("inf")  # the coarser march changes the frame, a little
+    assert moving["marched_per_ray"] < 0.6 * exact["marched_per_ray"]
+    text = bench_render.report(moving, {"commit": "abc"}, "cfg.yml", "a camera")
+    assert "state `low_move`; PSNR of its rgb against the exact frame:" in text

@@ -1,0 +1,128 @@
+"""Tier 2, the viewer's moving frames: which frame the viewer asks for (poro_nerfstudio/viewer_frame.py), and the
+coarser preview the model renders for it (PoroNerfactoModel.get_outputs_for_camera).
+
+The viewer's render thread is nerfstudio's own ``RenderStateMachine`` class, built without its viewer (the attributes
+the model reads are set by hand: ``benchmarks.bench_render.on_viewer_thread``), so the thread check is the one a real
+viewer passes. References: the exact render
+(the resting frame must be it, bit for bit, and the preview must not leak into the next exact render) and, for the
+preview's quadrature, the closed-form transmittance of a constant field, ``exp(-(L / delta0) softplus(a))``.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+
+import pytest
+import torch
+from torch import Tensor
+
+from benchmarks.bench_render import on_viewer_thread as in_render_thread
+from poro_nerfstudio.geometry import ray_aabb_intersect
+from poro_nerfstudio.viewer_frame import ViewerFrame, current_viewer_frame
+from test_bench_render import small_camera
+from test_model import BOX, DELTA0, BallField, fill_grid, make_model
+
+
+def test_no_viewer_frame_outside_the_viewers_render_threads():
+    assert current_viewer_frame() is None
+    other = {}
+    thread = threading.Thread(target=lambda: other.update(frame=current_viewer_frame()))
+    thread.start()
+    thread.join()
+    assert other == {"frame": None}
+
+
+@pytest.mark.parametrize("state, moving", [("low_move", True), ("low_static", True), ("high", False)])
+def test_the_render_threads_state_and_shown_outputs_are_read(state, moving):
+    frame = in_render_thread(current_viewer_frame, state, output="depth", split="normals")
+    assert frame == ViewerFrame(moving=moving, shown=frozenset({"depth", "normals"}))
+    assert in_render_thread(current_viewer_frame, state).shown == {"rgb"}  # no split view: its output is not shown
+
+
+def test_a_render_thread_without_the_attributes_read_gives_no_frame():
+    assert in_render_thread(current_viewer_frame, "low_move", panel=False) is None
+
+
+def exact_and_preview(model, camera, state: str = "low_move", output: str = "rgb"):
+    with torch.no_grad():
+        exact = model.get_outputs_for_camera(camera)
+        preview = in_render_thread(lambda: model.get_outputs_for_camera(camera), state, output=output)
+        again = model.get_outputs_for_camera(camera)
+    for key in exact:
+        assert torch.equal(exact[key], again[key]), f"{key}: the preview leaked into the next exact render"
+    return exact, preview
+
+
+@pytest.fixture(scope="module")
+def ball_model():
+    model = make_model(BallField(sharpness=60.0))
+    fill_grid(model, updates=8)
+    model.eval()
+    return model
+
+
+def test_the_resting_frame_is_the_exact_render(ball_model):
+    exact, resting = exact_and_preview(ball_model, small_camera(), state="high")
+    assert resting.keys() == exact.keys()
+    for key in exact:
+        assert torch.equal(resting[key], exact[key]), key
+
+
+def test_a_moving_frame_marches_twice_as_coarse_and_keeps_the_outputs(ball_model):
+    assert ball_model.viewer_preview_step == 2.0  # the bounded default
+    exact, preview = exact_and_preview(ball_model, small_camera(40))  # the ball: ~40 pixels
+    assert preview.keys() == exact.keys()  # the viewer's "Output type" list does not change between frames
+    marched_exact, marched_preview = exact["marched_samples_per_ray"].sum(), preview["marched_samples_per_ray"].sum()
+    assert 0.4 < float(marched_preview / marched_exact) < 0.6
+    hit = exact["accumulation"] > 0.5
+    assert hit.sum() > 20
+    assert (preview["accumulation"][hit] - exact["accumulation"][hit]).abs().max() < 0.05
+    assert (preview["rgb"] - exact["rgb"]).abs().mean() < 0.01
+    assert torch.isnan(preview["normals"]).all()  # not shown: skipped (they cost six field evaluations per ray)
+    assert not torch.isnan(exact["normals"]).any()
+
+
+def test_a_moving_frame_that_shows_the_normals_computes_them(ball_model):
+    _, preview = exact_and_preview(ball_model, small_camera(), output="normals")
+    assert not torch.isnan(preview["normals"]).any()
+
+
+def test_a_preview_step_of_one_renders_moving_frames_exactly():
+    model = make_model(BallField(sharpness=60.0), viewer_preview_step=1.0)
+    fill_grid(model, updates=8)
+    model.eval()
+    exact, preview = exact_and_preview(model, small_camera(), output="normals")
+    for key in exact:
+        assert torch.equal(preview[key], exact[key]), key
+
+
+class ConstantField(BallField):
+    """The same logit everywhere: transmittance over a length ``L`` is ``exp(-(L / delta0) softplus(a))``."""
+
+    def __init__(self, logit: float) -> None:
+        super().__init__()
+        self.logit = logit
+
+    def logits_and_features(self, positions: Tensor) -> tuple[Tensor, Tensor]:
+        return torch.full(positions.shape[:-1], self.logit), positions
+
+
+def test_the_preview_is_a_coarser_quadrature_of_the_same_optical_depth():
+    """The preview's steps are twice as long and its weights still normalise by delta0: each ray's accumulation
+    matches the closed form through the box. (Normalising by the step instead halves every optical depth.)"""
+    softplus = 0.7 * DELTA0 / (2 * BOX)  # optical depth ~0.7 straight through the box
+    model = make_model(ConstantField(math.log(math.expm1(softplus))), skip_empty_space=False)
+    model.eval()
+    camera = small_camera(12)
+    exact, preview = exact_and_preview(model, camera)
+    rays = camera.generate_rays(camera_indices=0)
+    o, d = rays.origins.reshape(-1, 3), rays.directions.reshape(-1, 3)
+    t_min, t_max, hit = ray_aabb_intersect(o, d, torch.tensor([-BOX] * 3 + [BOX] * 3))
+    length = torch.where(hit, t_max - t_min.clamp(min=model.near_plane), torch.zeros_like(t_max))
+    expected = 1.0 - torch.exp(-length / DELTA0 * softplus)
+    assert expected.max() > 0.4
+    for outputs, steps in ((exact, 1), (preview, 2)):
+        got = outputs["accumulation"].reshape(-1)
+        # a ray's last step may be cut at the box, or run past it by up to one step of the march
+        assert (got - expected).abs().max() < steps * 1.1 * softplus, (steps, (got - expected).abs().max())
