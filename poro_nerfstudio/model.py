@@ -255,8 +255,11 @@ class PoroNerfactoModel(Model):
         """nerfstudio's whole-image render. A viewer's moving frame (:mod:`poro_nerfstudio.viewer_frame`: the small
         preview it draws while the camera moves, replaced by the exact frame once it rests) is marched
         ``viewer_preview_step`` times coarser and computes "normals" only if the viewer shows them; every other
-        caller, and the resting frame, gets the exact render."""
+        caller, and the resting frame, gets the exact render. Viewer frames run on ``viewer_threads`` torch threads."""
         frame = current_viewer_frame()
+        threads = self.config.viewer_threads
+        if frame is not None and threads and torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)  # this thread's OpenMP team only (the option's docstring says why)
         if frame is None or not frame.moving or (self.viewer_preview_step == 1.0 and "normals" in frame.shown):
             return super().get_outputs_for_camera(camera, obb_box=obb_box)
         _PREVIEW.settings = _Preview(step_scale=self.viewer_preview_step, normals="normals" in frame.shown)

@@ -247,6 +247,14 @@ class PoroNerfactoModelConfig(ModelConfig):
     exact step and cone angles, and skip "normals" unless they are shown. 1: every frame exact. None: 2 for bounded
     scenes, 1 for unbounded ones. Measured on 200x200 frames (docs/after_training.md, Viewer): at 2, the bundled
     mic and lego_200 render ~2x faster at ~40 dB against the exact frame; horns ~1.3x at 27 dB."""
+    viewer_threads: int = 1
+    """torch intra-op threads on the viewer's render thread (set there once, with ``torch.set_num_threads``, which
+    changes that thread's OpenMP team and the default of threads started later; the main thread, which trains, keeps
+    its own). 0: leave torch's setting. Why 1: the main thread already holds an OpenMP team of one thread per core,
+    so a second team on the render thread puts more OpenMP threads than cores, and libgomp then puts its workers to
+    sleep between parallel regions instead of spinning. Measured on 2 cores (``tools/after_training/thread_penalty.py``,
+    the bundled mic at 200x200): 1.41 s per frame on a second thread with 2 torch threads, 0.85 s with 1, 0.67-0.86 s
+    on the main thread. Not measured on more cores, where one thread may lose to a throttled team: try 0 there."""
     # -- host
     retain_freed_memory: bool = True
     """Keep freed host memory in the process for the next step instead of returning it to the OS (glibc only; see
@@ -345,6 +353,9 @@ class PoroNerfactoModelConfig(ModelConfig):
                 f"--pipeline.model.hash-anneal-start-levels must be between 1 and --pipeline.model.num-levels "
                 f"({self.num_levels}), got {self.hash_anneal_start_levels}."
             )
+        if not (isinstance(self.viewer_threads, int) and self.viewer_threads >= 0):
+            raise ValueError(f"--pipeline.model.viewer-threads must be an integer >= 0 (0: torch's setting), got "
+                             f"{self.viewer_threads!r}.")
         if self.viewer_preview_step is not None and not 1 <= self.viewer_preview_step < math.inf:
             raise ValueError(f"--pipeline.model.viewer-preview-step must be >= 1 (1: every viewer frame exact), got "
                              f"{self.viewer_preview_step}.")

@@ -126,3 +126,19 @@ def test_the_preview_is_a_coarser_quadrature_of_the_same_optical_depth():
         got = outputs["accumulation"].reshape(-1)
         # a ray's last step may be cut at the box, or run past it by up to one step of the march
         assert (got - expected).abs().max() < steps * 1.1 * softplus, (steps, (got - expected).abs().max())
+
+
+def test_viewer_frames_render_on_one_torch_thread_and_leave_the_main_threads_setting(ball_model):
+    main_threads = torch.get_num_threads()
+
+    def frame():
+        torch.set_num_threads(2)  # a fresh render thread may start with more
+        ball_model.get_outputs_for_camera(small_camera(8))
+        return torch.get_num_threads()
+
+    try:
+        assert in_render_thread(frame, "high") == 1
+        assert in_render_thread(frame, "low_move") == 1
+        assert torch.get_num_threads() == main_threads
+    finally:
+        torch.set_num_threads(main_threads)  # the global default for threads started later is set back too
