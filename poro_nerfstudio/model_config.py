@@ -244,13 +244,15 @@ class PoroNerfactoModelConfig(ModelConfig):
     viewer_preview_step: Optional[float] = None
     """In the viewer's moving frames only (the small previews nerfstudio's viewer draws while the camera moves,
     replaced by the exact frame once it rests; :mod:`poro_nerfstudio.viewer_frame`), march this many times the
-    exact step and cone angles, and skip "normals" unless they are shown. 1: every frame exact. None: 2 for bounded
+    exact step and cone angles, and skip "normals" unless they are shown (NaN-filled: a frame drawn just as "Output
+    type" switches to normals shows black until the rerender the switch triggers). 1: the exact march (normals still
+    skipped unless shown). None: 2 for bounded
     scenes, 1 for unbounded ones. Measured on 200x200 frames (docs/after_training.md, Viewer): at 2, the bundled
     mic and lego_200 render ~2x faster at ~40 dB against the exact frame; horns ~1.3x at 27 dB."""
     viewer_threads: int = 1
-    """torch intra-op threads on the viewer's render thread (set there once, with ``torch.set_num_threads``, which
-    changes that thread's OpenMP team and the default of threads started later; the main thread, which trains, keeps
-    its own). 0: leave torch's setting. Why 1: the main thread already holds an OpenMP team of one thread per core,
+    """torch intra-op threads on the viewer's render thread (checked at each frame and set there with
+    ``torch.set_num_threads``, which changes that thread's OpenMP team and the default of threads started later; the
+    main thread, which trains, keeps its own). 0: leave torch's setting. Why 1: the main thread already holds an OpenMP team of one thread per core,
     so a second team on the render thread puts more OpenMP threads than cores, and libgomp then puts its workers to
     sleep between parallel regions instead of spinning. Measured on 2 cores (``tools/after_training/thread_penalty.py``,
     the bundled mic at 200x200): 1.41 s per frame on a second thread with 2 torch threads, 0.85 s with 1, 0.67-0.86 s
@@ -357,7 +359,7 @@ class PoroNerfactoModelConfig(ModelConfig):
             raise ValueError(f"--pipeline.model.viewer-threads must be an integer >= 0 (0: torch's setting), got "
                              f"{self.viewer_threads!r}.")
         if self.viewer_preview_step is not None and not 1 <= self.viewer_preview_step < math.inf:
-            raise ValueError(f"--pipeline.model.viewer-preview-step must be >= 1 (1: every viewer frame exact), got "
+            raise ValueError(f"--pipeline.model.viewer-preview-step must be >= 1 (1: the exact march), got "
                              f"{self.viewer_preview_step}.")
         if not self.normals_step >= 0:
             raise ValueError(f"--pipeline.model.normals-step must be >= 0 (0: the exact gradient), got {self.normals_step}.")

@@ -15,6 +15,7 @@ nerfstudio version renames them, the answer is None (every frame exact), never a
 
 from __future__ import annotations
 
+import sys
 import threading
 from dataclasses import dataclass
 from typing import FrozenSet, Optional
@@ -34,11 +35,9 @@ class ViewerFrame:
 
 
 def _render_thread_class() -> Optional[type]:
-    try:
-        from nerfstudio.viewer.render_state_machine import RenderStateMachine
-    except ImportError:  # a nerfstudio without the viewer
-        return None
-    return RenderStateMachine
+    """nerfstudio's ``RenderStateMachine``, if its module is loaded: if it is not, no thread can be one of its threads
+    (and ns-render, ns-eval and ns-export do not import the viewer for this check)."""
+    return getattr(sys.modules.get("nerfstudio.viewer.render_state_machine"), "RenderStateMachine", None)
 
 
 def current_viewer_frame() -> Optional[ViewerFrame]:

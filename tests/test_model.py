@@ -279,7 +279,7 @@ def test_a_checkpoint_from_another_region_is_refused():
         (dict(loss="mle", mle_start_step=-1), "mle-start-step must be an integer >= 0"),
         (dict(loss="mle", mle_mse_mult=-1.0), "mle-mse-mult must be >= 0"),
         (dict(mle_start_step=100), "but --pipeline.model.loss is 'mse'. Add --pipeline.model.loss mle"),
-        (dict(viewer_preview_step=0.5), r"viewer-preview-step must be >= 1 \(1: every viewer frame exact\)"),
+        (dict(viewer_preview_step=0.5), r"viewer-preview-step must be >= 1 \(1: the exact march\)"),
         (dict(viewer_threads=-1), r"viewer-threads must be an integer >= 0 \(0: torch's setting\)"),
     ],
     ids=["near>=far", "focus_margin", "min_weight", "mle_eps", "budget", "init_accumulation", "early_stop", "mle_temp",

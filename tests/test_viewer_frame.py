@@ -45,12 +45,21 @@ def test_a_render_thread_without_the_attributes_read_gives_no_frame():
 
 
 def exact_and_preview(model, camera, state: str = "low_move", output: str = "rgb"):
+    """The exact render (main thread), and ``state``'s frame on one viewer thread, which then renders the resting
+    frame too, as the viewer's long-lived thread goes from moving to resting: that one must be the exact render
+    (up to the summation order of its one torch thread)."""
+
+    def frames():
+        first = model.get_outputs_for_camera(camera)
+        threading.current_thread().state = "high"
+        return first, model.get_outputs_for_camera(camera)
+
     with torch.no_grad():
         exact = model.get_outputs_for_camera(camera)
-        preview = in_render_thread(lambda: model.get_outputs_for_camera(camera), state, output=output)
-        again = model.get_outputs_for_camera(camera)
+        preview, resting = in_render_thread(frames, state, output=output)
     for key in exact:
-        assert torch.equal(exact[key], again[key]), f"{key}: the preview leaked into the next exact render"
+        assert torch.allclose(resting[key], exact[key], rtol=1e-5, atol=1e-6, equal_nan=True), \
+            f"{key}: the preview leaked into the viewer thread's next (resting) frame"
     return exact, preview
 
 
@@ -66,7 +75,7 @@ def test_the_resting_frame_is_the_exact_render(ball_model):
     exact, resting = exact_and_preview(ball_model, small_camera(), state="high")
     assert resting.keys() == exact.keys()
     for key in exact:
-        assert torch.equal(resting[key], exact[key]), key
+        assert torch.allclose(resting[key], exact[key], rtol=1e-5, atol=1e-6), key
 
 
 def test_a_moving_frame_marches_twice_as_coarse_and_keeps_the_outputs(ball_model):
@@ -94,7 +103,7 @@ def test_a_preview_step_of_one_renders_moving_frames_exactly():
     model.eval()
     exact, preview = exact_and_preview(model, small_camera(), output="normals")
     for key in exact:
-        assert torch.equal(preview[key], exact[key]), key
+        assert torch.allclose(preview[key], exact[key], rtol=1e-5, atol=1e-6), key
 
 
 class ConstantField(BallField):
@@ -139,6 +148,8 @@ def test_viewer_frames_render_on_one_torch_thread_and_leave_the_main_threads_set
     try:
         assert in_render_thread(frame, "high") == 1
         assert in_render_thread(frame, "low_move") == 1
-        assert torch.get_num_threads() == main_threads
+        torch.set_num_threads(2)
+        ball_model.get_outputs_for_camera(small_camera(8))  # not a viewer frame: the main thread's setting stays
+        assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(main_threads)  # the global default for threads started later is set back too
