@@ -32,7 +32,7 @@ from collections import defaultdict
 from contextlib import contextmanager
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Callable, Dict, List, Optional, Sequence, TypeVar
+from typing import Callable, Dict, List, Optional, Sequence, Tuple, TypeVar
 
 import torch
 
@@ -147,18 +147,16 @@ def measure(model, camera, repeats: int, viewer_state: Optional[str] = None) -> 
     (one thread for all of them, as the viewer's lives for the session: a thread per frame would time the start of a
     new OpenMP team each frame), and its PSNR against the exact frame."""
     if viewer_state is None:
-        result = _measure(model, camera, repeats)
-        del result["last_rgb"]
-        return result
-    result = on_viewer_thread(lambda: _measure(model, camera, repeats), viewer_state)
-    preview = result.pop("last_rgb")
+        return _measure(model, camera, repeats)[0]
+    result, preview = on_viewer_thread(lambda: _measure(model, camera, repeats), viewer_state)
     mse = float(((preview - render(model, camera)["rgb"]) ** 2).mean())
     result["viewer_state"] = viewer_state
     result["psnr_vs_exact"] = float("inf") if mse == 0 else -10.0 * math.log10(mse)
     return result
 
 
-def _measure(model, camera, repeats: int) -> Dict[str, object]:
+def _measure(model, camera, repeats: int) -> Tuple[Dict[str, object], torch.Tensor]:
+    """:func:`measure`'s result on the calling thread, and the last frame's rgb."""
     outputs = render(model, camera)  # warm-up: allocations, the coarse table's cache
     times: List[float] = []
     for _ in range(repeats):
@@ -177,8 +175,8 @@ def _measure(model, camera, repeats: int) -> Dict[str, object]:
         "times": times, "rays": rays, "wrapped_frame_s": wrapped,
         "steps": {k: totals[k] / repeats for k in STEPS},
         "marched_per_ray": per_ray("marched_samples_per_ray"), "evaluated_per_ray": per_ray("samples_per_ray"),
-        "outputs": sorted(outputs), "viewer_state": None, "psnr_vs_exact": None, "last_rgb": outputs["rgb"],
-    }  # fmt: skip
+        "outputs": sorted(outputs), "viewer_state": None, "psnr_vs_exact": None,
+    }, outputs["rgb"]  # fmt: skip
 
 
 def report(result: Dict[str, object], facts: Dict[str, str], config: Path, camera_note: str) -> str:

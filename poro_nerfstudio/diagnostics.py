@@ -69,16 +69,17 @@ def export_outputs(
     the normals' field evaluations (most of this function's cost) and fills "normals" with NaN, so that the keys stay
     the same: for viewer frames that do not display them (:mod:`poro_nerfstudio.viewer_frame`).
     """
+    packed = dict(ray_indices=kept.ray_indices, num_rays=kept.num_rays)
     with torch.no_grad():
-        packed = dict(ray_indices=kept.ray_indices, num_rays=kept.num_rays)
         depth_bg = compositing.expected_depth_with_background(weights, kept.t_mids, t_far[:, None], **packed)
+    if not with_normals:
+        return {"normals": torch.full_like(kept.rays_o, float("nan")), "depth_with_background": depth_bg}
+    with torch.no_grad():
         depth = compositing.expected_depth(weights, kept.t_mids, near=0.0, **packed)  # unclipped at the far end
     if normals_step > 0:
         gradients = lambda x: normals.central_difference_gradients(field.logits, x, normals_step)  # noqa: E731
     else:
         gradients = field.logit_gradients
-    if not with_normals:
-        return {"normals": torch.full_like(kept.rays_o, float("nan")), "depth_with_background": depth_bg}
     return {
         "normals": normals.surface_normals(gradients, kept.rays_o, kept.rays_d, depth, accumulation),
         "depth_with_background": depth_bg,

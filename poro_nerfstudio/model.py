@@ -260,7 +260,7 @@ class PoroNerfactoModel(Model):
         threads = self.config.viewer_threads
         if frame is not None and threads and torch.get_num_threads() != threads:
             torch.set_num_threads(threads)  # this thread's OpenMP team only (the option's docstring says why)
-        if frame is None or not frame.moving or (self.viewer_preview_step == 1.0 and "normals" in frame.shown):
+        if frame is None or not frame.moving:
             return super().get_outputs_for_camera(camera, obb_box=obb_box)
         _PREVIEW.settings = _Preview(step_scale=self.viewer_preview_step, normals="normals" in frame.shown)
         try:

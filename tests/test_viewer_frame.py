@@ -46,8 +46,7 @@ def test_a_render_thread_without_the_attributes_read_gives_no_frame():
 
 def exact_and_preview(model, camera, state: str = "low_move", output: str = "rgb"):
     """The exact render (main thread), and ``state``'s frame on one viewer thread, which then renders the resting
-    frame too, as the viewer's long-lived thread goes from moving to resting: that one must be the exact render
-    (up to the summation order of its one torch thread)."""
+    frame too, as the viewer's long-lived thread goes from moving to resting: that one must be the exact render."""
 
     def frames():
         first = model.get_outputs_for_camera(camera)
@@ -58,8 +57,7 @@ def exact_and_preview(model, camera, state: str = "low_move", output: str = "rgb
         exact = model.get_outputs_for_camera(camera)
         preview, resting = in_render_thread(frames, state, output=output)
     for key in exact:
-        assert torch.allclose(resting[key], exact[key], rtol=1e-5, atol=1e-6, equal_nan=True), \
-            f"{key}: the preview leaked into the viewer thread's next (resting) frame"
+        assert torch.equal(resting[key], exact[key]), f"{key}: the preview leaked into the viewer thread's next frame"
     return exact, preview
 
 
@@ -75,7 +73,7 @@ def test_the_resting_frame_is_the_exact_render(ball_model):
     exact, resting = exact_and_preview(ball_model, small_camera(), state="high")
     assert resting.keys() == exact.keys()
     for key in exact:
-        assert torch.allclose(resting[key], exact[key], rtol=1e-5, atol=1e-6), key
+        assert torch.equal(resting[key], exact[key]), key
 
 
 def test_a_moving_frame_marches_twice_as_coarse_and_keeps_the_outputs(ball_model):
@@ -103,7 +101,7 @@ def test_a_preview_step_of_one_renders_moving_frames_exactly():
     model.eval()
     exact, preview = exact_and_preview(model, small_camera(), output="normals")
     for key in exact:
-        assert torch.allclose(preview[key], exact[key], rtol=1e-5, atol=1e-6), key
+        assert torch.equal(preview[key], exact[key]), key
 
 
 class ConstantField(BallField):
