@@ -30,13 +30,16 @@ Usage::
     flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.ablation_mle --quick
     flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.ablation_mle
     flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.ablation_mle --field voxel --scenes lego_200 \
-        --time-points 60,120,300,600      # poro-plenoxels: ablation_mle_plenoxels.md
+        --time-points 60,120,300,600 --meshes      # poro-plenoxels: ablation_mle_plenoxels.md, mesh_iou_*.md
+
+``--meshes`` then scores each run's level-set meshes (:mod:`benchmarks.mesh_iou`) at its last point.
 """
 
 from __future__ import annotations
 
 import argparse
 import functools
+import subprocess
 import sys
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
@@ -163,16 +166,42 @@ def write_report(results: Results, specs: Sequence[RunSpec], out_dir: Path, pref
     return written + [path]
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
+def mesh_commands(specs: Sequence[Any], prefix: str, runs_dir: Path, data_root: Path, out_dir: Path
+                  ) -> List[List[str]]:  # fmt: skip
+    """``--meshes``: one ``benchmarks.mesh_iou --run-dir`` command per run (its last checkpoint), named
+    ``<prefix>_<scene>_<loss>`` (the result ``mesh_iou_<prefix>_<scene>_<loss>.md``)."""
+    return [
+        [sys.executable, "-m", "benchmarks.mesh_iou", "--run-dir", str(Path(runs_dir) / spec.run_id),
+         "--name", f"{prefix}_{spec.scene_name}_{spec.method.rsplit('-', 1)[1]}",
+         "--data-root", str(data_root), "--out-dir", str(out_dir)]
+        for spec in specs
+    ]  # fmt: skip
+
+
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     add_common_arguments(parser, default_points=BENCHMARK_POINTS_S, methods_help=None)
     parser.add_argument("--field", choices=sorted(FIELDS), default="hash",
                         help="hash: poro-nerfacto (the default); voxel: poro-plenoxels (prefix ablation_mle_plenoxels)")
-    args = parser.parse_args(argv)
+    parser.add_argument("--meshes", action="store_true",
+                        help="then score each run's level-set meshes at its last point (benchmarks.mesh_iou --run-dir, "
+                             "one process per run): mesh_iou_<prefix>_<scene>_<mse|mle>.md")  # fmt: skip
+    return parser
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
     quiet_warnings()
     prefix = "ablation_mle" + ("_plenoxels" if args.field == "voxel" else "") + ("_quick" if args.quick else "")
     specs = specs_from_args(args, FIELDS[args.field][1], DEFAULT_SCENES, {}, {})
-    return run_study(specs, args, prefix, functools.partial(write_report, field=args.field))
+    rc = run_study(specs, args, prefix, functools.partial(write_report, field=args.field))
+    if rc == 0 and args.meshes:
+        for cmd in mesh_commands(specs, prefix, args.runs_dir, args.data_root, args.out_dir):
+            print(" ".join(cmd), flush=True)
+            rc = subprocess.call(cmd)
+            if rc != 0:
+                return rc
+    return rc
 
 
 if __name__ == "__main__":

@@ -7,7 +7,10 @@ and learning rate, over the seeds,
 
 - test PSNR at each point: the median, and the lowest and highest seed;
 - runs stopped: by the trainer's non-finite guard (a ``NonFiniteError`` in the report's failed runs), or failed
-  otherwise; and runs that got worse: test PSNR at the last point more than 1 dB below the first point's;
+  otherwise; runs that collapsed: test PSNR at the last point at or below the scene's constant-colour floor
+  (:func:`benchmarks.evaluation.constant_colour_psnr` on the runs' own test views: the score of the scene's mean
+  colour, so such a run has learned nothing); and runs that got worse: test PSNR at the last point more than 1 dB
+  below the first point's;
 - the loss curve's spread (``train_loss_jitter``: the standard deviation of step-to-step log loss ratios, median over
   the seeds, for the last interval), the silhouette error and the steps reached (medians, last point);
 - the level-set meshes' silhouette IoU, for the runs ``benchmarks.mesh_iou --run-dir`` scored (its ``.json``
@@ -35,9 +38,11 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 from benchmarks import provenance
 from benchmarks.cli import DEFAULT_DATA_ROOT, DEFAULT_RESULTS_DIR
+from benchmarks.evaluation import constant_colour_psnr
 from benchmarks.files import read_csv, write_text
 from benchmarks.plots import plot_panels
 from benchmarks.reports import fmt, markdown_header, markdown_table
+from benchmarks.scenes import eval_view_files, resolve_scene
 
 FILE = re.compile(r"^activation(?P<bf16>_bf16)?_(?P<scene>.+)_s(?P<seed>\d+)\.csv$")
 FAILED = re.compile(r"^- (?P<run_id>\S+): (?P<message>.*)$")
@@ -71,6 +76,17 @@ def collect(results_dir: Path, data_root: Path) -> List[Dict[str, Any]]:
     for path in results_dir.glob("mesh_iou_*.json"):
         summary = json.loads(path.read_text())
         meshes[Path(summary["config"]).name] = summary  # harness runs: the config is the run folder, its id
+    floors: Dict[Tuple[str, str], Optional[float]] = {}
+
+    def floor(scene: str, views: Any) -> Optional[float]:
+        """The constant-colour PSNR of ``scene`` on the ``;``-joined view names ``views`` (cached), None if unnamed."""
+        if not views or not isinstance(views, str):
+            return None
+        if (scene, views) not in floors:
+            files = eval_view_files(resolve_scene(scene, data_root), views.split(";"))
+            floors[scene, views] = constant_colour_psnr(files)
+        return floors[scene, views]
+
     records = []
     for csv_path in sorted(results_dir.glob("activation*_s*.csv")):
         m = FILE.match(csv_path.name)
@@ -93,6 +109,7 @@ def collect(results_dir: Path, data_root: Path) -> List[Dict[str, Any]]:
                 "scene": m["scene"], "precision": "bfloat16" if m["bf16"] else "float32", "seed": int(m["seed"]),
                 "activation": activation, "lr": float(lr),
                 "rows": {float(r["point"]): r for r in by_run.get(run_id, [])},
+                "floor": floor(m["scene"], by_run[run_id][-1].get("eval_views")) if run_id in by_run else None,
                 "failure": failures.get(run_id),
                 "mesh": meshes.get(run_id),
             })  # fmt: skip
@@ -127,6 +144,10 @@ def summary_rows(records: Sequence[Dict[str, Any]], points: Sequence[float]) -> 
         last = points[-1]
         guard = sum(1 for r in recs if r["failure"] and "NonFiniteError" in r["failure"])
         other = sum(1 for r in recs if r["failure"] and "NonFiniteError" not in r["failure"])
+        collapsed = sum(
+            1 for r in recs
+            if last in r["rows"] and r["floor"] is not None and r["rows"][last]["psnr"] <= r["floor"]
+        )  # fmt: skip
         worse = sum(
             1 for r in recs
             if points[0] in r["rows"] and last in r["rows"]
@@ -139,7 +160,7 @@ def summary_rows(records: Sequence[Dict[str, Any]], points: Sequence[float]) -> 
         out.append([
             scene, precision, activation, f"{lr:g}", str(len(recs)),
             *(_range([r["rows"][p]["psnr"] for r in recs if p in r["rows"]]) for p in points),
-            f"{guard} / {other} / {worse}",
+            f"{guard} / {other} / {collapsed} / {worse}",
             fmt(_median([r.get("train_loss_jitter") for r in at_last]), 3),
             fmt(_median([r.get("silhouette_error") for r in at_last]), 3),
             fmt(_median([r.get("step") for r in at_last]), 0),
@@ -148,17 +169,43 @@ def summary_rows(records: Sequence[Dict[str, Any]], points: Sequence[float]) -> 
     return out
 
 
+def _floors(records: Sequence[Dict[str, Any]]) -> Dict[Tuple[str, float], float]:
+    """(scene, floor) -> floor for each distinct constant-colour floor among ``records`` (one per scene's views)."""
+    return {(r["scene"], r["floor"]): r["floor"] for r in records if r["floor"] is not None}
+
+
+def _time_series(records: Sequence[Dict[str, Any]], scene: str, precision: str, points: Sequence[float]
+                 ) -> Dict[str, List[Tuple[float, Optional[float]]]]:  # fmt: skip
+    """Per "activation, lr" of ``scene`` and ``precision``: (median training time, median test PSNR) over the seeds at
+    each point, the seconds each point's rows record (a step ends past its budget)."""
+    groups: Dict[str, List[Dict[str, Any]]] = {}
+    for r in records:
+        if (r["scene"], r["precision"]) == (scene, precision):
+            groups.setdefault(f"{r['activation']}, lr {r['lr']:g}", []).append(r)
+    series = {}
+    for label, recs in groups.items():
+        rows = [[r["rows"][p] for r in recs if p in r["rows"]] for p in points]
+        medians = [(_median([row.get("train_time_s") for row in at]), _median([row["psnr"] for row in at]))
+                   for at in rows if at]  # fmt: skip
+        series[label] = [(t, psnr) for t, psnr in medians if t is not None]
+    return series
+
+
 def write_summary(records: Sequence[Dict[str, Any]], points: Sequence[float], out_dir: Path,
                   facts: Dict[str, str]) -> List[Path]:  # fmt: skip
-    """``activation_summary.md`` (the table) and ``activation_summary.png`` (PSNR at the last point against the
-    learning rate, one panel per scene and precision, one line per activation: medians over the seeds)."""
+    """``activation_summary.md`` (the table) and ``activation_summary.png``: per scene and precision, PSNR at the last
+    point against the learning rate (one line per activation) and PSNR against training time (one line per
+    activation and learning rate); medians over the seeds."""
     header = ["scene", "precision", "activation", "lr", "seeds",
               *(f"PSNR at {p:g} s: median [min, max]" for p in points),
-              f"stopped by guard / failed / worse by {WORSE_DB:g} dB", "loss jitter", "silhouette err", "steps",
+              f"stopped by guard / failed / collapsed / worse by {WORSE_DB:g} dB", "loss jitter", "silhouette err", "steps",
               "mesh IoU at rho 0.5 / 0.2 / 0.1 (runs scored)"]
     notes = [
         "rows: the per-seed reports activation[_bf16]_<scene>_s<seed>.md beside this file, each with its command and "
         "commit; PSNR on the study's 8 protocol views (lego_200) or test images (horns)",
+        "collapsed: test PSNR at the last point at or below the scene's constant-colour floor (its test views "
+        "predicted by their mean colour: " + ", ".join(f"{scene} {value:.2f} dB" for (scene, _), value in
+                                                        sorted(_floors(records).items())) + ")",
         "loss jitter: standard deviation of log(L_t / L_(t-1)) over the last interval's steps (median over seeds)",
         "mesh IoU: benchmarks.mesh_iou --run-dir on a run's last checkpoint (mesh_iou_activation_*.md beside this "
         "file; the 25 protocol views), median over the runs scored",
@@ -179,6 +226,8 @@ def write_summary(records: Sequence[Dict[str, Any]], points: Sequence[float], ou
             ]  # fmt: skip
         panels.append({"title": f"{scene}, {precision}: PSNR at {points[-1]:g} s (median of seeds)",
                        "ylabel": "PSNR (dB)", "xlabel": "log10 learning rate", "series": series})
+        panels.append({"title": f"{scene}, {precision}: PSNR against training time (median of seeds)",
+                       "ylabel": "PSNR (dB)", "series": _time_series(records, scene, precision, points)})
     png = out_dir / "activation_summary.png"
     if panels:
         plot_panels(png, f"density against porosity\n{facts['machine']}; torch {facts['torch']}", panels,

@@ -112,6 +112,22 @@ def evaluate(model: Any, dataset: Any, views: Sequence[int]) -> Dict[str, Any]:
     }
 
 
+def constant_colour_psnr(files: Sequence[Path]) -> float:
+    """The test PSNR of the best single colour: each image of ``files`` (read as :func:`load_ground_truth` reads it)
+    predicted by one colour, the mean of all their pixels, PSNR per view (``10 log10(1 / MSE)``, data range 1) and
+    the mean over the views, as :func:`evaluate` averages a model's.
+
+    This is what a model that learned only the scene's average colour scores, the floor below which a run has
+    learned nothing from the images: the summaries count a run that ends at or below it as collapsed. (The colour
+    that maximises the mean of per-view PSNRs differs slightly from the pooled mean; the floor is within a fraction
+    of a dB of that maximum.)"""
+    images = [load_ground_truth(f)[0].double() for f in files]
+    if not images:
+        raise ValueError("constant_colour_psnr needs at least one image.")
+    colour = torch.cat([im.reshape(-1, 3) for im in images]).mean(dim=0)
+    return float(statistics.fmean(float(-10.0 * torch.log10(((im - colour) ** 2).mean())) for im in images))
+
+
 def parse_per_view(text: Optional[str]) -> Dict[str, float]:
     """``"r_0:25.1;r_8:24.0"`` -> ``{"r_0": 25.1, "r_8": 24.0}``."""
     if not text:

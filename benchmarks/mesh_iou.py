@@ -170,7 +170,7 @@ def report(result: Dict[str, Any], facts: Dict[str, str], scene: str, resolution
     return text
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--scene", help="'bundled' (the 100x100 mic), or a Blender scene folder or name under "
@@ -188,7 +188,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         help="where --scene's training run goes")  # fmt: skip
     parser.add_argument("--out-dir", type=Path, default=DEFAULT_RESULTS_DIR)
     parser.add_argument("--name", help="the result file's suffix: mesh_iou_<name>.md (default: the scene's name)")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
     quiet_warnings()
     facts = provenance.facts()
     if args.scene is not None:

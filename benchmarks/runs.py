@@ -181,9 +181,16 @@ def _check_fingerprint(state: Dict[str, Any], spec: RunSpec, run_dir: Path) -> N
                            "--runs-dir.")  # fmt: skip
 
 
+VIEWER_ONLY_SETTINGS = frozenset({"viewer_threads", "viewer_preview_step"})
+"""Model settings read only on the viewer's render thread (``PoroNerfactoModel.get_outputs_for_camera`` with a
+:func:`poro_nerfstudio.viewer_frame.current_viewer_frame`): they change no training step and no frame the harness
+evaluates, so a run trained before one of them existed (or with another value) is still the same run."""
+
+
 def _check_model_settings(state: Dict[str, Any], settings: Dict[str, str], spec: RunSpec, run_dir: Path) -> None:
     then = state["model_settings"]
-    changed = sorted(k for k in set(settings) | set(then) if settings.get(k) != then.get(k))
+    changed = sorted(k for k in set(settings) | set(then)
+                     if settings.get(k) != then.get(k) and k not in VIEWER_ONLY_SETTINGS)  # fmt: skip
     if changed:
         raise RuntimeError(
             f"{run_dir} was trained with other model settings than {spec.method}'s now (the defaults changed?): "

@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import re
 from pathlib import Path
-from typing import List, Optional
+from typing import List, Optional, Sequence
 
 from benchmarks.files import write_text
 
@@ -78,6 +78,24 @@ def protocol_view_names(scene: Path) -> List[str]:
     meta = json.loads((Path(scene) / "transforms_test.json").read_text())
     names = [Path(fr["file_path"]).name for fr in meta["frames"]]
     return [n for n in names if (_view_number(n) or 0) % PROTOCOL_EVERY == 0]
+
+
+def eval_view_files(scene: Path, names: Sequence[str]) -> List[Path]:
+    """The image files of the test views ``names`` (file stems, as :func:`benchmarks.evaluation.evaluate` records
+    them in ``eval_views``) of ``scene``, in the order given: a Blender scene's ``transforms_test.json`` frames
+    (``./test/r_0`` names ``test/r_0.png``), a real capture's ``transforms.json`` frames (a path with its suffix).
+    Raises ``ValueError`` naming a view the json does not list."""
+    scene = Path(scene)
+    meta = json.loads((scene / ("transforms.json" if is_real_capture(scene) else "transforms_test.json")).read_text())
+    by_stem = {}
+    for frame in meta["frames"]:
+        path = scene / frame["file_path"]
+        by_stem[path.stem] = path if path.suffix else path.with_suffix(".png")
+    missing = [n for n in names if n not in by_stem]
+    if missing:
+        raise ValueError(f"{scene}: no test view named {missing[0]!r} in its transforms json; were the runs trained on "
+                         "another copy of the scene? Pass the --data-root they used.")
+    return [by_stem[n] for n in names]
 
 
 def select_views(n: int, total: int) -> List[int]:

@@ -44,7 +44,7 @@ from poro_nerfstudio.occupancy import OccupancyGrid
 from poro_nerfstudio.packed_samples import PackedSamples
 from poro_nerfstudio.sample_selection import select_and_evaluate, select_samples, thin_samples
 from poro_nerfstudio.transmittance import weights_from_logits_packed
-from poro_nerfstudio.viewer_frame import current_viewer_frame
+from poro_nerfstudio.viewer_frame import check_interrupt, current_viewer_frame, interrupts_between_chunks
 
 DEFAULT_NEAR_PLANE = 0.05  # world units: the floor of the near plane, nerfacto's value
 
@@ -255,18 +255,23 @@ class PoroNerfactoModel(Model):
         """nerfstudio's whole-image render. A viewer's moving frame (:mod:`poro_nerfstudio.viewer_frame`: the small
         preview it draws while the camera moves, replaced by the exact frame once it rests) is marched
         ``viewer_preview_step`` times coarser and computes "normals" only if the viewer shows them; every other
-        caller, and the resting frame, gets the exact render. Viewer frames run on ``viewer_threads`` torch threads."""
+        caller, and the resting frame, gets the exact render. Viewer frames run on ``viewer_threads`` torch threads,
+        without the viewer's per-line interrupt tracer: it is checked once per chunk instead
+        (:func:`~poro_nerfstudio.viewer_frame.interrupts_between_chunks`)."""
         frame = current_viewer_frame()
+        if frame is None:
+            return super().get_outputs_for_camera(camera, obb_box=obb_box)
         threads = self.config.viewer_threads
-        if frame is not None and threads and torch.get_num_threads() != threads:
+        if threads and torch.get_num_threads() != threads:
             torch.set_num_threads(threads)  # this thread's OpenMP team only (the option's docstring says why)
-        if frame is None or not frame.moving:
-            return super().get_outputs_for_camera(camera, obb_box=obb_box)
-        _PREVIEW.settings = _Preview(step_scale=self.viewer_preview_step, normals="normals" in frame.shown)
-        try:
-            return super().get_outputs_for_camera(camera, obb_box=obb_box)
-        finally:
-            _PREVIEW.settings = None
+        with interrupts_between_chunks():  # the viewer's line tracer off; get_outputs checks once per chunk
+            if not frame.moving:
+                return super().get_outputs_for_camera(camera, obb_box=obb_box)
+            _PREVIEW.settings = _Preview(step_scale=self.viewer_preview_step, normals="normals" in frame.shown)
+            try:
+                return super().get_outputs_for_camera(camera, obb_box=obb_box)
+            finally:
+                _PREVIEW.settings = None
 
     @staticmethod
     def _preview() -> Optional[_Preview]:
@@ -275,6 +280,7 @@ class PoroNerfactoModel(Model):
 
     def get_outputs(self, ray_bundle: RayBundle) -> Dict[str, Tensor | dict]:
         """Render a batch of rays: the steps of the module docstring, one method each."""
+        check_interrupt()  # a viewer frame's chunk boundary: abandon the frame if the camera moved (viewer_frame)
         if self.training:
             self.camera_optimizer.apply_to_raybundle(ray_bundle)
         rays_o = ray_bundle.origins.reshape(-1, 3)

@@ -7,6 +7,11 @@ the rays per second the viewer measured (a 30 frames/s target) and are replaced 
 is what the user looks at. Both call ``model.get_outputs_for_camera`` the same way, so the model learns which it is
 rendering from the calling thread: :func:`current_viewer_frame`.
 
+The same thread installs a line tracer around each frame (nerfstudio's ``SetTrace(check_interrupt)``): a Python
+call on every line executed, so that a resting frame can be abandoned as soon as the camera moves again.
+:func:`interrupts_between_chunks` takes that tracer off for the frame and keeps its purpose: the model calls
+:func:`check_interrupt` before each chunk of rays, which runs the same ``check_interrupt`` once.
+
 Contract: outside a viewer render thread (``ns-render``, ``ns-eval``, ``ns-export``, training, tests) the answer is
 None, and the model renders exactly. Where it breaks: it reads attributes of nerfstudio's viewer (``state``,
 ``viewer.control_panel.output_render``, ``split``, ``split_output_render``) that are not a public API; if a
@@ -17,8 +22,11 @@ from __future__ import annotations
 
 import sys
 import threading
+from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import FrozenSet, Optional
+from typing import Callable, FrozenSet, Iterator, Optional
+
+_CHUNK_CHECK = threading.local()  # .check: the render thread's check_interrupt while a frame renders untraced
 
 MOVING_STATES = ("low_move", "low_static")
 """The viewer's low-resolution states: frames rendered while (or just after) the camera moves."""
@@ -55,3 +63,47 @@ def current_viewer_frame() -> Optional[ViewerFrame]:
     except AttributeError:
         return None
     return ViewerFrame(moving=state in MOVING_STATES, shown=frozenset(shown))
+
+
+def _render_threads_tracer() -> Optional[Callable]:
+    """The calling thread's trace function if it is its own ``RenderStateMachine.check_interrupt`` (the viewer's
+    interrupt tracer), else None: a debugger's or a coverage tool's tracer is never taken off."""
+    thread, cls, tracer = threading.current_thread(), _render_thread_class(), sys.gettrace()
+    if cls is None or not isinstance(thread, cls) or tracer is None:
+        return None
+    is_own = getattr(tracer, "__self__", None) is thread and getattr(tracer, "__func__", None) is getattr(
+        cls, "check_interrupt", None
+    )
+    return tracer if is_own else None
+
+
+@contextmanager
+def interrupts_between_chunks() -> Iterator[bool]:
+    """Within the block, the viewer's per-line interrupt tracer is off on this thread and :func:`check_interrupt`
+    runs it once instead; yields whether it did. Outside a render thread, or under another tracer, nothing changes
+    (yields False). The tracer is restored on exit, also when an interrupt raises.
+
+    Why: the tracer calls a Python function on every line of every function the frame runs (the model's, torch's
+    Python layers, nerfstudio's), a cost per line, not per ray, that dominates the viewer's small moving frames.
+    What it costs: a frame is abandoned at the next chunk (``eval_num_rays_per_chunk`` rays) instead of the next line.
+    """
+    tracer = _render_threads_tracer()
+    if tracer is None:
+        yield False
+        return
+    sys.settrace(None)  # new calls on this thread are not traced; the caller's frames keep their own tracing
+    _CHUNK_CHECK.check = tracer
+    try:
+        yield True
+    finally:
+        _CHUNK_CHECK.check = None
+        sys.settrace(tracer)
+
+
+def check_interrupt() -> None:
+    """Inside :func:`interrupts_between_chunks` on a render thread: nerfstudio's ``check_interrupt`` once, which
+    raises its ``IOChangeException`` (and clears the flag) if the viewer asked to abandon this frame. Elsewhere a
+    no-op."""
+    check = getattr(_CHUNK_CHECK, "check", None)
+    if check is not None:
+        check(None, "line", None)

@@ -142,6 +142,30 @@ def test_mle_ablation_compares_the_voxel_fields_runs_with_field_voxel():
     assert ablation_mle.compare_scene(rows, "lego_200")[0] is None, "poro-nerfacto has no MLE run here"
 
 
+def test_mle_ablation_meshes_score_each_run_under_the_committed_names(tmp_path: Path):
+    """--meshes: one mesh_iou --run-dir command per run of the study, parsed by mesh_iou's own parser, named as the
+    committed plenoxels results are (mesh_iou_ablation_mle_plenoxels_lego_200_{mse,mle}.md)."""
+    from benchmarks import mesh_iou
+
+    (tmp_path / "lego_200").mkdir()  # a folder resolve_scene accepts as a Blender scene
+    (tmp_path / "lego_200" / "transforms_train.json").write_text("{}")
+    args = ablation_mle.build_parser().parse_args(["--field", "voxel", "--scenes", "lego_200", "--time-points",
+                                                   "60,120,300,600", "--runs-dir", str(tmp_path / "runs"),
+                                                   "--data-root", str(tmp_path)])  # fmt: skip
+    specs = specs_from_args(args, ablation_mle.FIELDS["voxel"][1], ablation_mle.DEFAULT_SCENES, {}, {})
+    cmds = ablation_mle.mesh_commands(specs, "ablation_mle_plenoxels", args.runs_dir, args.data_root, tmp_path)
+    names = []
+    for cmd, spec in zip(cmds, specs):
+        assert cmd[1:3] == ["-m", "benchmarks.mesh_iou"]
+        assert Path(cmd[cmd.index("--run-dir") + 1]) == tmp_path / "runs" / spec.run_id
+        names.append(cmd[cmd.index("--name") + 1])
+        parsed = mesh_iou.build_parser().parse_args(cmd[3:])  # exits on an argument mesh_iou does not take
+        assert (parsed.run_dir, parsed.out_dir) == (tmp_path / "runs" / spec.run_id, tmp_path)
+    assert names == ["ablation_mle_plenoxels_lego_200_mse", "ablation_mle_plenoxels_lego_200_mle"]
+    for name in names:
+        assert (REPO / "benchmarks" / "results" / f"mesh_iou_{name}.md").is_file()
+
+
 def test_per_scene_points_views_and_skips(tmp_path: Path):
     # Two scene folders; nerfacto gets 600,1800 s and 3 views everywhere but lego_400 (300 s, 1 view), and the MLE
     # run on lego_400 is skipped. A per-scene setting for a scene not in the list is an error, not silently unused.
@@ -238,6 +262,20 @@ def test_a_run_state_of_an_older_layout_is_refused(tmp_path: Path):
         runs.run(spec, tmp_path / "runs")
 
 
+def test_a_changed_model_setting_refuses_the_run_unless_only_the_viewer_reads_it(tmp_path: Path):
+    """The run-state check: a setting the viewer alone reads (absent in a run trained before it existed, or another
+    value) keeps the run; any other changed setting, or one missing then, refuses it naming the setting."""
+    spec = RunSpec(scene=Path("scene"), method="poro-nerfacto-mse", points=(60.0,), eval_views=3)
+    now = {"grid_resolution": "64", "viewer_threads": "1", "viewer_preview_step": "None"}
+    assert runs.VIEWER_ONLY_SETTINGS == {"viewer_threads", "viewer_preview_step"}
+    for then in ({"grid_resolution": "64"}, {"grid_resolution": "64", "viewer_threads": "0"}, dict(now)):
+        runs._check_model_settings({"model_settings": then}, now, spec, tmp_path)
+    for then, name in (({"grid_resolution": "128", "viewer_threads": "1"}, "grid_resolution: 128 then, 64 now"),
+                       ({"viewer_threads": "1"}, "grid_resolution: None then, 64 now")):
+        with pytest.raises(RuntimeError, match=name):
+            runs._check_model_settings({"model_settings": then}, now, spec, tmp_path)
+
+
 def test_command_line_names_the_module_run_with_python_m(monkeypatch: pytest.MonkeyPatch):
     python = Path(sys.executable).name
     argv = ["/repo/benchmarks/scoreboard.py", "--scenes", "horns", "--prefix", "scoreboard real"]
@@ -308,27 +346,69 @@ def test_loss_jitter_is_the_spread_of_step_to_step_log_ratios():
     assert runs.loss_jitter([0.1, float("nan"), 0.2]) is None
 
 
+def _constant_colour_psnr_numpy(files) -> float:
+    """Slow twin of evaluation.constant_colour_psnr: numpy float64 from the PNGs, composited on white by hand."""
+    import numpy as np
+    from PIL import Image
+
+    images = []
+    for f in files:
+        rgba = np.asarray(Image.open(f).convert("RGBA"), dtype=np.float64) / 255.0
+        images.append(rgba[..., :3] * rgba[..., 3:] + (1.0 - rgba[..., 3:]))
+    colour = np.concatenate([im.reshape(-1, 3) for im in images]).mean(axis=0)
+    return float(np.mean([10 * np.log10(1.0 / np.mean((im - colour) ** 2)) for im in images]))
+
+
+def test_constant_colour_floor_and_the_view_files_it_reads(tmp_path: Path):
+    """eval_view_files maps recorded stems to a Blender scene's test PNGs (in the order given) and a real capture's
+    listed files, and names a view the json lacks; constant_colour_psnr equals its numpy twin, and the pooled mean
+    colour beats a shifted colour (it is the floor of a model that learned only the mean colour)."""
+    from benchmarks.evaluation import constant_colour_psnr
+    from benchmarks.scenes import eval_view_files
+
+    scene = REPO / "poro_nerfstudio" / "scene_data" / "mic_100"
+    files = eval_view_files(scene, ["r_16", "r_0"])
+    assert files == [scene / "test" / "r_16.png", scene / "test" / "r_0.png"]
+    with pytest.raises(ValueError, match="r_3"):
+        eval_view_files(scene, ["r_0", "r_3"])
+    real = tmp_path / "capture"
+    (real / "images").mkdir(parents=True)
+    (real / "transforms.json").write_text(json.dumps({"frames": [{"file_path": "images/a.jpg"},
+                                                                 {"file_path": "images/b.jpg"}]}))
+    assert eval_view_files(real, ["b"]) == [real / "images" / "b.jpg"]
+    floor = constant_colour_psnr(files)
+    assert floor == pytest.approx(_constant_colour_psnr_numpy(files), abs=1e-6)  # load_ground_truth composites in float32
+    assert 5.0 < floor < 30.0
+
+
 def test_activation_summary_counts_guard_stops_and_worse_runs(tmp_path: Path):
     """Two seeds' reports written by hand: medians and ranges of PSNR, a run stopped by the guard before its first
-    row (found through the rebuilt run ids), and a run that got worse, land in the right rows."""
+    row (found through the rebuilt run ids), a run that collapsed to the constant-colour floor (computed
+    independently here) and a run that got worse, land in the right rows."""
     import argparse as ap
 
     from benchmarks import activation_summary
+    from benchmarks.scenes import eval_view_files
     from benchmarks.variants import STUDIES, specs_for
 
     data_root = Path(__file__).resolve().parents[1] / "poro_nerfstudio" / "scene_data"
     scene = "mic_100"
     assert (data_root / scene).is_dir()
+    views = ["r_0", "r_64", "r_128"]
+    floor = _constant_colour_psnr_numpy(eval_view_files(data_root / scene, views))
     study = STUDIES["activation"]
     for seed, psnrs in ((1, (20.0, 25.0)), (2, (22.0, 19.0))):
         args = ap.Namespace(scenes=[scene], points=study.points, data_root=data_root, eval_views=None,
                             rays_per_batch=None, device="cpu", seed=seed)
         labelled = specs_for(study, args)
         rows = []
-        for label, spec in labelled[:2]:  # porosity at lr 1e-3 and 1e-2
-            for point, psnr in zip((60.0, 120.0), psnrs):
+        # porosity at lr 1e-3 and 1e-2 as psnrs; at lr 1e-1 seed 1 ends just under the floor, seed 2 just over it
+        at_1e1 = (floor + 3.0, floor - 1e-3) if seed == 1 else (floor + 0.5, floor + 1e-3)
+        for (label, spec), curve in zip(labelled[:3], (psnrs, psnrs, at_1e1)):
+            for point, psnr in zip((60.0, 120.0), curve):
                 rows.append(dict.fromkeys(CSV_FIELDS) | {"run_id": spec.run_id, "scene": scene, "point": point,
                                                          "psnr": psnr, "step": 10 * point, "train_loss_jitter": 0.1 * seed,
+                                                         "train_time_s": point + seed, "eval_views": ";".join(views),
                                                          "notes": f"variant: {label}"})
         write_csv(tmp_path / f"activation_{scene}_s{seed}.csv", rows)
         failed = labelled[3].spec if hasattr(labelled[3], "spec") else labelled[3][1]  # density, nerfacto's, 1e-3
@@ -336,10 +416,17 @@ def test_activation_summary_counts_guard_stops_and_worse_runs(tmp_path: Path):
             f"# report\n\n**Failed runs:**\n\n- {failed.run_id}: NonFiniteError: step 5: loss term 'rgb_loss' is nan\n"
         )
     records = activation_summary.collect(tmp_path, data_root)
-    assert len(records) == 6
+    assert len(records) == 8
     table = {(r[2], r[3]): r for r in activation_summary.summary_rows(records, (60.0, 120.0))}
     porosity = table[("porosity", "0.001")]
     assert porosity[4] == "2" and porosity[5] == "21.00 [20.00, 22.00]" and porosity[6] == "22.00 [19.00, 25.00]"
-    assert porosity[7] == "0 / 0 / 1"  # seed 2 went from 22 to 19 dB
+    assert porosity[7] == "0 / 0 / 0 / 1"  # seed 2 went from 22 to 19 dB, above the floor
     assert porosity[8] == "0.150"
-    assert table[("density, nerfacto's init", "0.001")][7] == "2 / 0 / 0"
+    assert table[("porosity", "0.1")][7] == "0 / 0 / 1 / 1"  # seed 1 ends under the floor (and 3 dB down)
+    assert table[("density, nerfacto's init", "0.001")][7] == "2 / 0 / 0 / 0"
+    series = activation_summary._time_series(records, scene, "float32", (60.0, 120.0))
+    assert series["porosity, lr 0.001"] == [(61.5, 21.0), (121.5, 22.0)]  # medians of the seeds' seconds and PSNRs
+    written = activation_summary.write_summary(records, (60.0, 120.0), tmp_path, dict(
+        machine="m", torch="t", command="c", commit="x"))
+    assert [p.name for p in written] == ["activation_summary.md", "activation_summary.png"]
+    assert f"{scene} {floor:.2f} dB" in written[0].read_text()

@@ -5,12 +5,14 @@ The viewer's render thread is nerfstudio's own ``RenderStateMachine`` class, bui
 the model reads are set by hand: ``benchmarks.bench_render.on_viewer_thread``), so the thread check is the one a real
 viewer passes. References: the exact render
 (the resting frame must be it, bit for bit, and the preview must not leak into the next exact render) and, for the
-preview's quadrature, the closed-form transmittance of a constant field, ``exp(-(L / delta0) softplus(a))``.
+preview's quadrature, the closed-form transmittance of a constant field, ``exp(-(L / delta0) softplus(a))``; for
+the interrupt, nerfstudio's own line tracer and ``check_interrupt`` installed as its ``_render_img`` installs them.
 """
 
 from __future__ import annotations
 
 import math
+import sys
 import threading
 
 import pytest
@@ -151,3 +153,96 @@ def test_viewer_frames_render_on_one_torch_thread_and_leave_the_main_threads_set
         assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(main_threads)  # the global default for threads started later is set back too
+
+
+def _under_the_viewers_tracer(fn, state: str = "high"):
+    """``fn(thread)`` on a render thread inside nerfstudio's own ``SetTrace(thread.check_interrupt)``, as
+    ``RenderStateMachine._render_img`` calls the model; returns (fn's result or the exception it raised, the trace
+    function installed on the thread right after fn, inside the block)."""
+    from nerfstudio.viewer_legacy.server import viewer_utils
+
+    def run():
+        thread = threading.current_thread()
+        thread.interrupt_render_flag = False
+        with viewer_utils.SetTrace(thread.check_interrupt):
+            try:
+                result = fn(thread)
+            except viewer_utils.IOChangeException as error:
+                result = error
+            return result, sys.gettrace(), thread.check_interrupt
+
+    return in_render_thread(run, state)
+
+
+def test_the_viewers_line_tracer_is_off_inside_the_model_and_restored_after(ball_model):
+    """Inside the model's steps no trace function runs (the per-line tracer costs a Python call per line); the
+    frame is the exact render; the tracer is back on the thread after the frame, for nerfstudio's own lines."""
+    seen = []
+    march = ball_model._march
+
+    def spy(*args, **kwargs):
+        seen.append(sys.gettrace())
+        return march(*args, **kwargs)
+
+    ball_model._march = spy
+    try:
+        with torch.no_grad():
+            exact = ball_model.get_outputs_for_camera(small_camera())
+            seen.clear()
+            for state in ("high", "low_move"):
+                (outputs, after, tracer) = _under_the_viewers_tracer(
+                    lambda _: ball_model.get_outputs_for_camera(small_camera()), state)
+                assert after == tracer, "the viewer's tracer was not restored"
+                if state == "high":
+                    for key in exact:
+                        assert torch.equal(outputs[key], exact[key]), key
+    finally:
+        del ball_model._march
+    assert seen and all(t is None for t in seen), seen
+
+
+def test_an_interrupt_abandons_the_frame_at_the_next_chunk(ball_model):
+    """The viewer asks to abandon the resting frame (the camera moved) while its first chunk renders: the next chunk
+    raises nerfstudio's IOChangeException before rendering, the flag is cleared, the tracer is back."""
+    from nerfstudio.viewer_legacy.server import viewer_utils
+
+    chunks = []
+    march, chunk = ball_model._march, ball_model.config.eval_num_rays_per_chunk
+
+    def frame(thread):
+        def first_chunk_moves_the_camera(*args, **kwargs):
+            chunks.append(1)
+            thread.interrupt_render_flag = True  # what RenderStateMachine.action does on a move during "high"
+            return march(*args, **kwargs)
+
+        ball_model._march = first_chunk_moves_the_camera
+        with torch.no_grad():
+            return ball_model.get_outputs_for_camera(small_camera(16))  # 256 rays: 4 chunks of 64
+
+    ball_model.config.eval_num_rays_per_chunk = 64
+    try:
+        result, after, tracer = _under_the_viewers_tracer(frame)
+    finally:
+        del ball_model._march
+        ball_model.config.eval_num_rays_per_chunk = chunk
+    assert isinstance(result, viewer_utils.IOChangeException)
+    assert len(chunks) == 1  # abandoned at the second chunk's check, not after the whole frame
+    assert after == tracer
+
+
+def test_another_tracer_is_left_on():
+    """A debugger's or coverage tool's tracer on a render thread is not the viewer's: it stays on in the model."""
+    from poro_nerfstudio.viewer_frame import interrupts_between_chunks
+
+    def foreign(frame, event, arg):
+        return None
+
+    def run():
+        sys.settrace(foreign)
+        try:
+            with interrupts_between_chunks() as bypassed:
+                return bypassed, sys.gettrace()
+        finally:
+            sys.settrace(None)
+
+    assert in_render_thread(run, "high") == (False, foreign)
