@@ -7,10 +7,10 @@ and learning rate, over the seeds,
 
 - test PSNR at each point: the median, and the lowest and highest seed;
 - runs stopped: by the trainer's non-finite guard (a ``NonFiniteError`` in the report's failed runs), or failed
-  otherwise; runs that collapsed: test PSNR at the last point at or below the scene's constant-colour floor
-  (:func:`benchmarks.evaluation.constant_colour_psnr` on the runs' own test views: the score of the scene's mean
-  colour, so such a run has learned nothing); and runs that got worse: test PSNR at the last point more than 1 dB
-  below the first point's;
+  otherwise; runs at or below the floor: test PSNR at the last point no better than the scene's constant-colour
+  floor (:func:`benchmarks.evaluation.constant_colour_psnr` on the runs' own test views: the score of the scene's
+  mean colour; such a run collapsed, or has not yet learned more than a flat image); and runs that got worse: test
+  PSNR at the last point more than 1 dB below the first point's;
 - the loss curve's spread (``train_loss_jitter``: the standard deviation of step-to-step log loss ratios, median over
   the seeds, for the last interval), the silhouette error and the steps reached (medians, last point);
 - the level-set meshes' silhouette IoU, for the runs ``benchmarks.mesh_iou --run-dir`` scored (its ``.json``
@@ -109,7 +109,8 @@ def collect(results_dir: Path, data_root: Path) -> List[Dict[str, Any]]:
                 "scene": m["scene"], "precision": "bfloat16" if m["bf16"] else "float32", "seed": int(m["seed"]),
                 "activation": activation, "lr": float(lr),
                 "rows": {float(r["point"]): r for r in by_run.get(run_id, [])},
-                "floor": floor(m["scene"], by_run[run_id][-1].get("eval_views")) if run_id in by_run else None,
+                "floor": floor(m["scene"], max(by_run[run_id], key=lambda r: float(r["point"])).get("eval_views"))
+                if run_id in by_run else None,
                 "failure": failures.get(run_id),
                 "mesh": meshes.get(run_id),
             })  # fmt: skip
@@ -198,14 +199,15 @@ def write_summary(records: Sequence[Dict[str, Any]], points: Sequence[float], ou
     activation and learning rate); medians over the seeds."""
     header = ["scene", "precision", "activation", "lr", "seeds",
               *(f"PSNR at {p:g} s: median [min, max]" for p in points),
-              f"stopped by guard / failed / collapsed / worse by {WORSE_DB:g} dB", "loss jitter", "silhouette err", "steps",
-              "mesh IoU at rho 0.5 / 0.2 / 0.1 (runs scored)"]
+              f"stopped by guard / failed / at or below floor / worse by {WORSE_DB:g} dB", "loss jitter",
+              "silhouette err", "steps", "mesh IoU at rho 0.5 / 0.2 / 0.1 (runs scored)"]
     notes = [
         "rows: the per-seed reports activation[_bf16]_<scene>_s<seed>.md beside this file, each with its command and "
         "commit; PSNR on the study's 8 protocol views (lego_200) or test images (horns)",
-        "collapsed: test PSNR at the last point at or below the scene's constant-colour floor (its test views "
-        "predicted by their mean colour: " + ", ".join(f"{scene} {value:.2f} dB" for (scene, _), value in
-                                                        sorted(_floors(records).items())) + ")",
+        "at or below floor: test PSNR at the last point no better than the scene's constant-colour floor (its test "
+        "views predicted by their mean colour: "
+        + (", ".join(f"{scene} {value:.2f} dB" for (scene, _), value in sorted(_floors(records).items())) or "none")
+        + "): collapsed, or not yet trained past a flat image",
         "loss jitter: standard deviation of log(L_t / L_(t-1)) over the last interval's steps (median over seeds)",
         "mesh IoU: benchmarks.mesh_iou --run-dir on a run's last checkpoint (mesh_iou_activation_*.md beside this "
         "file; the 25 protocol views), median over the runs scored",

@@ -84,16 +84,18 @@ def interrupts_between_chunks() -> Iterator[bool]:
     (yields False). The tracer is restored on exit, also when an interrupt raises.
 
     Why: the tracer calls a Python function on every line of every function the frame runs (the model's, torch's
-    Python layers, nerfstudio's), a cost per line, not per ray, that dominates the viewer's small moving frames.
-    What it costs: a frame is abandoned at the next chunk (``eval_num_rays_per_chunk`` rays) instead of the next line.
+    Python layers, nerfstudio's): a cost per line, not per ray, of a few percent of a frame (measured in
+    ``docs/after_training.md``, Viewer). What it costs: a frame is abandoned at the next chunk
+    (``eval_num_rays_per_chunk`` rays, ~0.15 s of a 200x200 frame on 2 cores) instead of the next line. A request
+    made during the last chunk is seen by the tracer on nerfstudio's next line after the frame, as before.
     """
     tracer = _render_threads_tracer()
     if tracer is None:
         yield False
         return
-    sys.settrace(None)  # new calls on this thread are not traced; the caller's frames keep their own tracing
-    _CHUNK_CHECK.check = tracer
     try:
+        sys.settrace(None)  # no trace events on this thread until the restore, in any frame
+        _CHUNK_CHECK.check = tracer
         yield True
     finally:
         _CHUNK_CHECK.check = None

@@ -346,8 +346,9 @@ def test_loss_jitter_is_the_spread_of_step_to_step_log_ratios():
     assert runs.loss_jitter([0.1, float("nan"), 0.2]) is None
 
 
-def _constant_colour_psnr_numpy(files) -> float:
-    """Slow twin of evaluation.constant_colour_psnr: numpy float64 from the PNGs, composited on white by hand."""
+def _constant_colour_psnr_numpy(files, shift: float = 0.0) -> float:
+    """Slow twin of evaluation.constant_colour_psnr: numpy float64 from the PNGs, composited on white by hand; the
+    colour moved by ``shift`` on every channel when given."""
     import numpy as np
     from PIL import Image
 
@@ -355,7 +356,7 @@ def _constant_colour_psnr_numpy(files) -> float:
     for f in files:
         rgba = np.asarray(Image.open(f).convert("RGBA"), dtype=np.float64) / 255.0
         images.append(rgba[..., :3] * rgba[..., 3:] + (1.0 - rgba[..., 3:]))
-    colour = np.concatenate([im.reshape(-1, 3) for im in images]).mean(axis=0)
+    colour = np.concatenate([im.reshape(-1, 3) for im in images]).mean(axis=0) + shift
     return float(np.mean([10 * np.log10(1.0 / np.mean((im - colour) ** 2)) for im in images]))
 
 
@@ -377,8 +378,9 @@ def test_constant_colour_floor_and_the_view_files_it_reads(tmp_path: Path):
                                                                  {"file_path": "images/b.jpg"}]}))
     assert eval_view_files(real, ["b"]) == [real / "images" / "b.jpg"]
     floor = constant_colour_psnr(files)
-    assert floor == pytest.approx(_constant_colour_psnr_numpy(files), abs=1e-6)  # load_ground_truth composites in float32
-    assert 5.0 < floor < 30.0
+    # load_ground_truth composites in float32, hence 1e-6 dB
+    assert floor == pytest.approx(_constant_colour_psnr_numpy(files), abs=1e-6)
+    assert all(_constant_colour_psnr_numpy(files, shift) < floor for shift in (-0.05, 0.05))
 
 
 def test_activation_summary_counts_guard_stops_and_worse_runs(tmp_path: Path):

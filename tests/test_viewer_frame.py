@@ -228,6 +228,7 @@ def test_an_interrupt_abandons_the_frame_at_the_next_chunk(ball_model):
     assert isinstance(result, viewer_utils.IOChangeException)
     assert len(chunks) == 1  # abandoned at the second chunk's check, not after the whole frame
     assert after == tracer
+    assert tracer.__self__.interrupt_render_flag is False  # cleared, as nerfstudio's check clears it
 
 
 def test_another_tracer_is_left_on():
