@@ -76,11 +76,18 @@ def test_sigkill_during_a_save_keeps_the_last_whole_checkpoint_and_resumes(tmp_p
         proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=out, stderr=subprocess.STDOUT, env=env)
     try:
         deadline = time.monotonic() + 300
-        while not list(run_dir.glob(".step-*.ckpt.partial")) or not list(ckpt_dir.glob("step-*.ckpt")):
-            assert proc.poll() is None, f"ns-train exited early:\n{log.read_text()[-4000:]}"
-            assert time.monotonic() < deadline, "ns-train wrote no checkpoint within 300 s"
-            time.sleep(0.0005)
-        proc.kill()  # SIGKILL: no handler runs
+        while True:
+            while not list(run_dir.glob(".step-*.ckpt.partial")) or not list(ckpt_dir.glob("step-*.ckpt")):
+                assert proc.poll() is None, f"ns-train exited early:\n{log.read_text()[-4000:]}"
+                assert time.monotonic() < deadline, "ns-train wrote no checkpoint within 300 s"
+                time.sleep(0.0005)
+            # Freeze it and look again: the save the poll saw may have finished in between (a loaded machine
+            # deschedules this process between the glob and the kill). Frozen, a partial file means mid-save.
+            proc.send_signal(signal.SIGSTOP)
+            if list(run_dir.glob(".step-*.ckpt.partial")):
+                break
+            proc.send_signal(signal.SIGCONT)
+        proc.kill()  # SIGKILL (also ends a stopped process): no handler runs
     finally:
         proc.kill()
         proc.wait(timeout=60)
