@@ -10,12 +10,12 @@ stopped, and on a complete ``--runs-dir`` it only rewrites the reports.
 :data:`PLAN` is the committed study (``docs/activation_study.md``):
 
 - float32, all nine variants (three activations by three learning rates): lego_200 and horns, seeds 42, 43, 44;
-- bfloat16 autocast: all nine on lego_200, seeds 42, 43, 44; the three at lr 1e-2 on horns seeds 42 and 43;
+- bfloat16 autocast: the same, all nine variants on lego_200 and horns, seeds 42, 43, 44;
 - level-set meshes of the three lr-1e-2 runs of lego_200 seed 42 (:data:`MESHES`).
 
-At 120 s per run and the evaluations, a run takes ~2.7 min on lego_200 and ~3.7 min on horns on a 2-core CPU:
-about 4.5 hours from an empty ``--runs-dir`` (bfloat16 runs take fewer steps in the same 120 s, but the same
-evaluations). ``--dry-run`` prints the commands without running them.
+At 120 s per run and the evaluations, a run takes ~2.7 min on lego_200 and ~3.7 min on horns on a 2-core CPU in
+float32, ~3.5 and ~6.3 min in bfloat16 (its evaluations render under autocast too): about 7 hours from an empty
+``--runs-dir``. ``--dry-run`` prints the commands without running them.
 
 Usage::
 
@@ -40,8 +40,7 @@ is activation-major, three learning rates each)."""
 
 PLAN: Tuple[Tuple[str, str, int, Optional[Tuple[int, ...]]], ...] = (
     *(("activation", scene, seed, None) for scene in ("lego_200", "horns") for seed in SEEDS),
-    *(("activation_bf16", "lego_200", seed, None) for seed in SEEDS),
-    *(("activation_bf16", "horns", seed, LR_1E2) for seed in (42, 43)),
+    *(("activation_bf16", scene, seed, None) for scene in ("lego_200", "horns") for seed in SEEDS),
 )
 """(study, scene, seed, variants to train or None for all nine), one ``benchmarks.variants`` invocation each."""
 
