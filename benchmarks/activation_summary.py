@@ -76,7 +76,7 @@ def collect(results_dir: Path, data_root: Path) -> List[Dict[str, Any]]:
     for path in results_dir.glob("mesh_iou_*.json"):
         summary = json.loads(path.read_text())
         meshes[Path(summary["config"]).name] = summary  # harness runs: the config is the run folder, its id
-    floors: Dict[Tuple[str, str], Optional[float]] = {}
+    floors: Dict[Tuple[str, str], float] = {}
 
     def floor(scene: str, views: Any) -> Optional[float]:
         """The constant-colour PSNR of ``scene`` on the ``;``-joined view names ``views`` (cached), None if unnamed."""
@@ -170,9 +170,9 @@ def summary_rows(records: Sequence[Dict[str, Any]], points: Sequence[float]) -> 
     return out
 
 
-def _floors(records: Sequence[Dict[str, Any]]) -> Dict[Tuple[str, float], float]:
-    """(scene, floor) -> floor for each distinct constant-colour floor among ``records`` (one per scene's views)."""
-    return {(r["scene"], r["floor"]): r["floor"] for r in records if r["floor"] is not None}
+def _floors(records: Sequence[Dict[str, Any]]) -> List[Tuple[str, float]]:
+    """(scene, floor) for each distinct constant-colour floor among ``records`` (one per scene's views), sorted."""
+    return sorted({(r["scene"], r["floor"]) for r in records if r["floor"] is not None})
 
 
 def _time_series(records: Sequence[Dict[str, Any]], scene: str, precision: str, points: Sequence[float]
@@ -206,7 +206,7 @@ def write_summary(records: Sequence[Dict[str, Any]], points: Sequence[float], ou
         "commit; PSNR on the study's 8 protocol views (lego_200) or test images (horns)",
         "at or below floor: test PSNR at the last point no better than the scene's constant-colour floor (its test "
         "views predicted by their mean colour: "
-        + (", ".join(f"{scene} {value:.2f} dB" for (scene, _), value in sorted(_floors(records).items())) or "none")
+        + (", ".join(f"{scene} {value:.2f} dB" for scene, value in _floors(records)) or "none")
         + "): collapsed, or not yet trained past a flat image",
         "loss jitter: standard deviation of log(L_t / L_(t-1)) over the last interval's steps (median over seeds)",
         "mesh IoU: benchmarks.mesh_iou --run-dir on a run's last checkpoint (mesh_iou_activation_*.md beside this "

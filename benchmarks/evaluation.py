@@ -117,8 +117,8 @@ def constant_colour_psnr(files: Sequence[Path]) -> float:
     predicted by one colour, the mean of all their pixels, PSNR per view (``10 log10(1 / MSE)``, data range 1) and
     the mean over the views, as :func:`evaluate` averages a model's.
 
-    This is what a model that learned only the scene's average colour scores, the floor below which a run has
-    learned nothing from the images: the summaries count a run that ends at or below it as collapsed. (The colour
+    This is what a model that learned only the scene's average colour scores: a run that ends at or below it has
+    collapsed or not yet learned more than a flat image (the activation summary's "at or below floor"). (The colour
     that maximises the mean of per-view PSNRs differs slightly from the pooled mean; the floor is within a fraction
     of a dB of that maximum.)"""
     images = [load_ground_truth(f)[0].double() for f in files]
