@@ -39,12 +39,13 @@ from __future__ import annotations
 
 import argparse
 import functools
-import subprocess
 import sys
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
-from benchmarks.cli import BENCHMARK_POINTS_S, add_common_arguments, quiet_warnings, run_study, specs_from_args
+from benchmarks.cli import (
+    BENCHMARK_POINTS_S, add_common_arguments, quiet_warnings, run_commands, run_study, specs_from_args,
+)  # fmt: skip
 from benchmarks.files import write_text
 from benchmarks.methods import PLENOXELS_METHODS, PORO_METHODS
 from benchmarks.plots import plot_panels
@@ -196,11 +197,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     specs = specs_from_args(args, FIELDS[args.field][1], DEFAULT_SCENES, {}, {})
     rc = run_study(specs, args, prefix, functools.partial(write_report, field=args.field))
     if rc == 0 and args.meshes:
-        for cmd in mesh_commands(specs, prefix, args.runs_dir, args.data_root, args.out_dir):
-            print(" ".join(cmd), flush=True)
-            rc = subprocess.call(cmd)
-            if rc != 0:
-                return rc
+        rc = run_commands(mesh_commands(specs, prefix, args.runs_dir, args.data_root, args.out_dir))
     return rc
 
 

@@ -26,12 +26,11 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import subprocess
 import sys
 from pathlib import Path
 from typing import List, Optional, Sequence, Tuple
 
-from benchmarks.cli import DEFAULT_DATA_ROOT, DEFAULT_RESULTS_DIR, DEFAULT_RUNS_DIR
+from benchmarks.cli import DEFAULT_DATA_ROOT, DEFAULT_RESULTS_DIR, DEFAULT_RUNS_DIR, run_commands
 
 SEEDS = (42, 43, 44)
 LR_1E2 = (1, 4, 7)
@@ -95,16 +94,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--out-dir", type=Path, default=DEFAULT_RESULTS_DIR)
     parser.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
     args = parser.parse_args(argv)
-    steps = commands(args.runs_dir, args.data_root, args.out_dir)
-    for i, cmd in enumerate(steps, 1):
-        print(f"[{i}/{len(steps)}] {' '.join(cmd)}", flush=True)
-        if args.dry_run:
-            continue
-        rc = subprocess.call(cmd)
-        if rc != 0:
-            print(f"step {i} failed (exit {rc}); the steps before it are done and kept", file=sys.stderr)
-            return rc
-    return 0
+    return run_commands(commands(args.runs_dir, args.data_root, args.out_dir), dry_run=args.dry_run)
 
 
 if __name__ == "__main__":

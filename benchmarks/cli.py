@@ -7,6 +7,8 @@ scene's own value beats the all-scenes one, which beats the script's default.
 from __future__ import annotations
 
 import argparse
+import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Sequence, Set, Tuple
@@ -148,3 +150,18 @@ def run_study(specs: Sequence[RunSpec], args: argparse.Namespace, prefix: str,
     results = run_many(specs, args.runs_dir, csv_path, baseline_rows=baseline_rows, command=facts["command"])
     written = write_report(results, specs, args.out_dir, prefix, provenance.finish(facts))
     return print_summary(results, [csv_path, *written], time.perf_counter() - t0)
+
+
+def run_commands(commands: Sequence[Sequence[str]], dry_run: bool = False) -> int:
+    """Run ``commands`` one after the other, each printed first as ``[i/n] command``; stop at the first that fails
+    and return its exit status (0 when all succeed). The steps before a failure are done and kept, so the same
+    call resumes where the studies' harness reuses finished runs. ``dry_run``: print them, run nothing."""
+    for i, cmd in enumerate(commands, 1):
+        print(f"[{i}/{len(commands)}] {' '.join(cmd)}", flush=True)
+        if dry_run:
+            continue
+        rc = subprocess.call(list(cmd))
+        if rc != 0:
+            print(f"step {i} failed (exit {rc}); the steps before it are done and kept", file=sys.stderr)
+            return rc
+    return 0

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 from benchmarks import ablation_mle, provenance, runs, scoreboard, sweep
-from benchmarks.cli import add_common_arguments, specs_from_args
+from benchmarks.cli import add_common_arguments, run_commands, specs_from_args
 from benchmarks.evaluation import parse_per_view
 from benchmarks.files import CSV_FIELDS, read_csv, write_csv
 from benchmarks.runs import RunSpec
@@ -432,3 +432,16 @@ def test_activation_summary_counts_guard_stops_and_worse_runs(tmp_path: Path):
         machine="m", torch="t", command="c", commit="x"))
     assert [p.name for p in written] == ["activation_summary.md", "activation_summary.png"]
     assert f"{scene} {floor:.2f} dB" in written[0].read_text()
+
+
+def test_run_commands_stops_at_the_first_failure_and_returns_its_status(tmp_path: Path, capsys):
+    def touch(name: str) -> list:
+        return [sys.executable, "-c", f"open({str(tmp_path / name)!r}, 'w').close()"]
+
+    fail = [sys.executable, "-c", "import sys; sys.exit(3)"]
+    assert run_commands([touch("a"), fail, touch("b")]) == 3
+    assert (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+    assert "step 2 failed (exit 3)" in capsys.readouterr().err
+    assert run_commands([touch("c"), fail], dry_run=True) == 0
+    assert not (tmp_path / "c").exists()
+    assert "[2/2]" in capsys.readouterr().out

@@ -12,7 +12,8 @@ viewer draws:
   can be compared with the photo.
 
 Usage: ``VIEWER_FRAME_LOG=frames.jsonl python tools/after_training/timed_viewer.py --load-config CFG
---viewer.websocket-port 7007``.
+--viewer.websocket-port 7007``; with ``train`` first (``timed_viewer.py train poro-nerfacto --vis viewer ...``) it
+runs nerfstudio's ``ns-train`` entry point instead, with the same hooks on the training run's viewer.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -82,4 +84,10 @@ render_state_machine.RenderStateMachine._send_output_to_viewer = send_output
 viewer.Viewer.handle_new_client = handle_new_client
 
 if __name__ == "__main__":
-    run_viewer.entrypoint()
+    if sys.argv[1:2] == ["train"]:  # ns-train, its viewer hooked the same way
+        from nerfstudio.scripts import train
+
+        sys.argv = [sys.argv[0], *sys.argv[2:]]
+        train.entrypoint()
+    else:
+        run_viewer.entrypoint()

@@ -3,10 +3,18 @@
     python tools/after_training/viewer_check.py --load-config outputs/mic/poro-nerfacto/main/config.yml \
         --screenshot docs/viewer_mic.jpg
 
+or, for the viewer of a run while it trains (``ns-train poro-nerfacto --vis viewer`` on the bundled scene)::
+
+    python tools/after_training/viewer_check.py --train 3000 --screenshot docs/viewer_mic_training.jpg
+
 What it does, and what it checks (each failure exits non-zero, naming the check):
 
-1. Starts ``ns-viewer --load-config CFG`` (through ``timed_viewer.py``: nerfstudio's entry point plus a frame log;
-   the browser is put on the first eval camera) and waits for its page (HTTP 200).
+1. Starts ``ns-viewer --load-config CFG``, or ``ns-train poro-nerfacto --vis viewer --max-num-iterations STEPS``
+   (through ``timed_viewer.py``: nerfstudio's entry points plus a frame log; the browser is put on the first eval
+   camera) and waits for its page (HTTP 200). A training run opens the browser once training has passed
+   ``--open-at-step`` (its occupancy grid pruned: at step 0 every cell is occupied and a frame costs many times
+   what it costs later), reports its steps per second before and while the browser is connected, and must still
+   be training when the checks end (the run quits when training completes, ``--viewer.quit-on-train-completion``).
 2. Starts ``chromium --headless`` with WebGL on SwiftShader (the CPU) and a DevTools port, and drives it over the
    DevTools protocol with ``websocket-client`` (a nerfstudio dependency): nothing is downloaded.
 3. Waits for the viewer's full-resolution (``high``) frame and screenshots the page. The viewport (the canvas) must
@@ -27,6 +35,7 @@ import base64
 import io
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -44,6 +53,16 @@ from PIL import Image
 
 HERE = Path(__file__).resolve().parent
 REQUIRED_OUTPUTS = ("depth", "accumulation", "samples_per_ray")
+
+
+STEP_LINE = re.compile(r"^\s*(\d+) \(\s*[\d.]+%\)", re.M)
+"""nerfstudio's progress line while it trains: ``<step> (<percent>%)  <iteration time> ...``."""
+
+
+def training_step(log: Path) -> int:
+    """The last training step ns-train printed in ``log`` (-1 before the first)."""
+    text = log.read_text(errors="replace") if log.exists() else ""
+    return max((int(m) for m in STEP_LINE.findall(text)), default=-1)
 
 
 def free_port() -> int:
@@ -166,7 +185,13 @@ PICK_OPTION = """(async () => {
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--load-config", type=Path, required=True)
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--load-config", type=Path, help="a finished run's config.yml: test ns-viewer on it")
+    source.add_argument("--train", type=int, metavar="STEPS",
+                        help="train poro-nerfacto on the bundled scene with --vis viewer for STEPS steps and test the "
+                             "viewer while it trains")  # fmt: skip
+    parser.add_argument("--open-at-step", type=int, default=300,
+                        help="--train: open the browser once training has printed this step")  # fmt: skip
     parser.add_argument("--screenshot", type=Path, required=True, help="where the RGB screenshot goes (.jpg/.png)")
     parser.add_argument("--depth-screenshot", type=Path, help="also save the page with the depth output")
     parser.add_argument("--summary", type=Path, help="write the Markdown summary here too")
@@ -176,7 +201,7 @@ def main() -> None:
     args = parser.parse_args()
     if not args.chromium:
         raise SystemExit("FAIL: no chromium on PATH (Debian: apt-get install chromium); pass --chromium")
-    if not args.load_config.is_file():
+    if args.load_config is not None and not args.load_config.is_file():
         raise SystemExit(f"FAIL: --load-config {args.load_config} is not a file (a run's config.yml)")
 
     work = Path(tempfile.mkdtemp(prefix="viewer_check_"))
@@ -184,16 +209,32 @@ def main() -> None:
     port, devtools_port = free_port(), free_port()
     env = dict(os.environ, VIEWER_FRAME_LOG=str(log))
     t_start = time.time()
+    if args.train is None:
+        what = "ns-viewer"
+        command = ["--load-config", str(args.load_config)]
+    else:
+        what = "ns-train --vis viewer"
+        command = ["train", "poro-nerfacto", "--vis", "viewer", "--max-num-iterations", str(args.train),
+                   "--min-num-iterations", str(args.train),
+                   "--output-dir", str(work / "outputs"), "--experiment-name", "mic", "--timestamp", "run"]  # fmt: skip
     server = subprocess.Popen(
-        [sys.executable, str(HERE / "timed_viewer.py"), "--load-config", str(args.load_config),
-         "--viewer.websocket-port", str(port)],
+        [sys.executable, str(HERE / "timed_viewer.py"), *command, "--viewer.websocket-port", str(port)],
         env=env, stdout=open(work / "viewer.log", "w"), stderr=subprocess.STDOUT, start_new_session=True,
     )  # fmt: skip
     browser = None
     lines = []
     try:
         wait_http(f"http://127.0.0.1:{port}/", 180)
-        lines.append(f"- ns-viewer served its page (HTTP 200) {time.time() - t_start:.0f} s after it started")
+        lines.append(f"- {what} served its page (HTTP 200) {time.time() - t_start:.0f} s after it started")
+        if args.train is not None:
+            while training_step(work / "viewer.log") < args.open_at_step:
+                if server.poll() is not None or time.time() - t_start > 1800:
+                    raise SystemExit(f"FAIL: training did not reach step {args.open_at_step} (exit {server.poll()})")
+                time.sleep(1)
+            t_open, step_open = time.time(), training_step(work / "viewer.log")
+            lines.append(f"- training reached step {step_open} {t_open - t_start:.0f} s after start, no browser "
+                         f"connected: {step_open / (t_open - t_start):.2f} steps/s (start-up included); the browser "
+                         "opens now")  # fmt: skip
         browser = subprocess.Popen(
             [args.chromium, "--headless=new", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
              "--ignore-gpu-blocklist", "--remote-allow-origins=*", f"--window-size={args.window}", f"--remote-debugging-port={devtools_port}",
@@ -319,6 +360,14 @@ def main() -> None:
                              "did not take the typed value)")  # fmt: skip
         else:
             lines.append("- found no Max res box to type into")
+        if args.train is not None:
+            step_end = training_step(work / "viewer.log")
+            lines.append(f"- while the browser was connected: training went from step {step_open} to {step_end} in "
+                         f"{time.time() - t_open:.0f} s, {(step_end - step_open) / (time.time() - t_open):.2f} "
+                         "steps/s (the viewer renders under the training lock: frames and steps take turns)")  # fmt: skip
+        if server.poll() is not None:
+            failures.append(f"{what} exited ({server.returncode}) before the checks ended"
+                            + (": pass more --train steps" if args.train is not None else ""))
         summary = "\n".join(lines)
         print(summary)
         if args.summary:
