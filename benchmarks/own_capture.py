@@ -24,7 +24,8 @@ run it under the CPU lock (it trains and renders). Every step is the nerfstudio 
 6. On the capture's run, as the README's "After training" section lists them: ``ns-render interpolate`` and
    ``spiral``, ``python -m poro_nerfstudio.camera_path --kind spiral`` then ``ns-render camera-path``;
    ``ns-export pointcloud``, then ``tsdf`` and ``poisson`` in the point cloud's 2-98 % box (nerfstudio's default
-   box, [-1, 1]^3, holds the cameras of a forward-facing capture, not the scene). Checked: each video's frame count
+   box, [-1, 1]^3, holds the cameras of a forward-facing capture, not the scene; ``tsdf`` takes it as
+   ``--bounding-box-min/max``, ``poisson`` as ``--obb-*``, the only box it reads). Checked: each video's frame count
    and size (ffprobe), each export's points or faces (open3d), and whether each video is upright: its first frame
    (the first eval camera's pose, or ``radius`` from it for the spirals) is compared with that camera's photo as
    rendered and turned by 180 degrees, and the better match is reported.
@@ -55,7 +56,7 @@ BIN = Path(sys.executable).parent
 
 
 class StepFailed(RuntimeError):
-    pass
+    """A step of the recipe failed; the message names the command and ends with its log's tail."""
 
 
 def run(args: Sequence[str], cwd: Path, log: Path) -> float:
@@ -73,6 +74,7 @@ def run(args: Sequence[str], cwd: Path, log: Path) -> float:
 
 
 def ns(name: str) -> str:
+    """The path of nerfstudio's command ``name`` beside this interpreter (the venv's ``bin``)."""
     return str(BIN / name)
 
 
@@ -125,6 +127,8 @@ def compare_poses(capture: Path, given: Path, names: Dict[str, str]) -> Dict[str
     dst = np.stack([ref[k][:3, 3] for k in keys])
     scale, rot, shift = umeyama(src, dst)
     residual = np.linalg.norm(scale * src @ rot.T + shift - dst, axis=1)
+    if len(keys) < 3:
+        raise StepFailed(f"a similarity fit needs 3 or more cameras, got {len(keys)}")
     spread = max(np.linalg.norm(dst[i] - dst[j]) for i in range(len(dst)) for j in range(i))
     angles = []
     for k in keys:
@@ -163,12 +167,14 @@ def video_facts(path: Path) -> Tuple[int, int, int]:
 
 
 def first_frame(path: Path) -> np.ndarray:
+    """An mp4's first frame, float64 RGB in [0, 1], ``[H, W, 3]``."""
     import mediapy
 
     return np.asarray(mediapy.read_video(str(path))[0], dtype=np.float64) / 255.0
 
 
 def psnr(a: np.ndarray, b: np.ndarray) -> float:
+    """PSNR in dB of two images in [0, 1]."""
     return float(-10 * np.log10(np.mean((a - b) ** 2)))
 
 
@@ -203,6 +209,7 @@ def first_eval_photo(work: Path, config: Path) -> Path:
 
 
 def cloud_box(ply: Path, low: float = 2.0, high: float = 98.0) -> Tuple[List[float], List[float], int]:
+    """The point cloud's per-axis ``low``-``high`` percentile box (rounded to 1e-3) and its number of points."""
     import open3d as o3d
 
     points = np.asarray(o3d.io.read_point_cloud(str(ply)).points)
@@ -211,9 +218,125 @@ def cloud_box(ply: Path, low: float = 2.0, high: float = 98.0) -> Tuple[List[flo
 
 
 def faces(ply: Path) -> int:
+    """The number of triangles of a mesh file."""
     import open3d as o3d
 
     return len(o3d.io.read_triangle_mesh(str(ply)).triangles)
+
+
+def intrinsics(capture: Path) -> str:
+    """The camera COLMAP recovered (ns-process-data's ``transforms.json``): model, focal lengths, principal point,
+    distortion."""
+    meta = json.loads((capture / "transforms.json").read_text())
+    dist = ", ".join(f"{k} {meta[k]:.4f}" for k in ("k1", "k2", "p1", "p2") if k in meta)
+    return (f"{meta.get('camera_model')} {meta['w']}x{meta['h']}: fl {meta['fl_x']:.1f} / {meta['fl_y']:.1f}, "
+            f"principal point ({meta['cx']:.1f}, {meta['cy']:.1f}); {dist}")  # fmt: skip
+
+
+def obb_args(box_min: Sequence[float], box_max: Sequence[float]) -> List[object]:
+    """ns-export's oriented-box flags for the axis-aligned box ``[box_min, box_max]`` (``ns-export poisson`` crops
+    only by ``--obb-*``: its ``--bounding-box-*`` flags are read by nothing in nerfstudio 1.1.5)."""
+    centre = [round((a + b) / 2, 3) for a, b in zip(box_min, box_max)]
+    scale = [round(b - a, 3) for a, b in zip(box_min, box_max)]
+    return ["--obb-center", *centre, "--obb-rotation", 0, 0, 0, "--obb-scale", *scale]
+
+
+def run_recipe(work: Path, given: Path, photos: Sequence[Path], steps: int, downscale: int) -> Dict[str, object]:
+    """Steps 2-6 of the module docstring in ``work`` (which holds ``photos/``); what the report needs."""
+    logs = work / "logs"
+    names = frame_names(photos)
+    res: Dict[str, object] = {"times": {}, "scores": {}, "after": []}
+    times, scores, after = res["times"], res["scores"], res["after"]
+    times["process"] = run([ns("ns-process-data"), "images", "--data", "photos", "--output-dir", "capture",
+                            "--matching-method", "exhaustive", "--no-gpu"], work, logs / "process.log")  # fmt: skip
+    res["registered"] = check_frames(photos, work / "capture", names)
+    res["camera"] = intrinsics(work / "capture")
+    res["poses"] = compare_poses(work / "capture", given, names)
+    res["split"] = give_split(work / "capture", given, names)
+    for tag, data in {"colmap": work / "capture", "given": given}.items():
+        times[f"train_{tag}"] = run([ns("ns-train"), "poro-nerfacto", "--data", data, "--output-dir", "outputs",
+                                     "--experiment-name", "capture", "--timestamp", tag, "--vis", "tensorboard",
+                                     "--max-num-iterations", steps, "--steps-per-save", steps],
+                                    work, logs / f"train_{tag}.log")  # fmt: skip
+        config = work / "outputs" / "capture" / "poro-nerfacto" / tag / "config.yml"
+        times[f"eval_{tag}"] = run([ns("ns-eval"), "--load-config", config, "--output-path", f"eval_{tag}.json"],
+                                   work, logs / f"eval_{tag}.log")  # fmt: skip
+        scores[tag] = json.loads((work / f"eval_{tag}.json").read_text())["results"]
+    config = work / "outputs" / "capture" / "poro-nerfacto" / "colmap" / "config.yml"
+    down = ["--downscale-factor", downscale]
+    videos = {
+        "interp.mp4": [ns("ns-render"), "interpolate", "--load-config", config, "--output-path", "renders/interp.mp4",
+                       "--pose-source", "eval", "--interpolation-steps", 4, "--frame-rate", 8, *down],
+        "spiral.mp4": [ns("ns-render"), "spiral", "--load-config", config, "--output-path", "renders/spiral.mp4",
+                       "--seconds", 3, "--frame-rate", 8, *down],
+    }  # fmt: skip
+    for name, cmd in videos.items():
+        after.append((f"ns-render {cmd[1]}", name, run(cmd, work, logs / f"{name}.log")))
+    wall = run([sys.executable, "-m", "poro_nerfstudio.camera_path", "--load-config", config, "--output-path",
+                "spiral_path.json", "--kind", "spiral", "--seconds", 3, "--frame-rate", 8], work,
+               logs / "camera_path.log")  # fmt: skip
+    wall += run([ns("ns-render"), "camera-path", "--load-config", config, "--camera-path-filename", "spiral_path.json",
+                 "--output-path", "renders/path.mp4", *down], work, logs / "path.mp4.log")  # fmt: skip
+    after.append(("camera_path --kind spiral, then ns-render camera-path (two start-ups)", "path.mp4", wall))
+    wall = run([ns("ns-export"), "pointcloud", "--load-config", config, "--output-dir", "exports/pc",
+                "--num-points", 50000, "--normal-method", "open3d"], work, logs / "pointcloud.log")  # fmt: skip
+    after.append(("ns-export pointcloud", "point_cloud.ply", wall))
+    box_min, box_max, res["num_points"] = cloud_box(work / "exports/pc/point_cloud.ply")
+    res["box"] = (box_min, box_max)
+    box = ["--bounding-box-min", *box_min, "--bounding-box-max", *box_max]
+    wall = run([ns("ns-export"), "tsdf", "--load-config", config, "--output-dir", "exports/tsdf", "--texture-method",
+                "tsdf", *down, *box], work, logs / "tsdf.log")  # fmt: skip
+    after.append(("ns-export tsdf (--bounding-box-min/max: the box)", "tsdf_mesh.ply", wall))
+    wall = run([ns("ns-export"), "poisson", "--load-config", config, "--output-dir", "exports/poisson",
+                "--num-points", 50000, "--normal-method", "open3d", "--texture-method", "point_cloud",
+                *obb_args(box_min, box_max)], work, logs / "poisson.log")  # fmt: skip
+    after.append(("ns-export poisson (--obb-center/rotation/scale: the box)", "poisson_mesh.ply", wall))
+    res["photo"] = first_eval_photo(work, config)
+    res["videos"] = {name: (video_facts(work / "renders" / name), upright(first_frame(work / "renders" / name),
+                                                                          res["photo"]))
+                     for _, name, _ in after if name.endswith(".mp4")}  # fmt: skip
+    res["faces"] = {name: faces(next((work / "exports").rglob(name))) for name in ("tsdf_mesh.ply", "poisson_mesh.ply")}
+    return res
+
+
+def write_report(out: Path, facts: Dict[str, str], work: Path, steps: int, photos: int, res: Dict[str, object]) -> str:
+    """The Markdown report of :func:`run_recipe`'s results, written to ``out``; returns its text."""
+    times, scores, poses, split = res["times"], res["scores"], res["poses"], res["split"]
+    report = [markdown_header("A user's own capture: horns' photos through ns-process-data, then poro-nerfacto",
+                              facts, [f"work folder: `{work}` (logs under `logs/`)",
+                                      f"{steps} training steps per run, one run at a time"])]  # fmt: skip
+    report.append("\n## ns-process-data\n")
+    report.append(markdown_table(
+        ["photos", "registered", "wall s", "centre residual after a similarity fit, median / max (% of spread)",
+         "rotation difference, median / max (deg)"],
+        [[photos, res["registered"], fmt(times["process"], 0),
+          f"{poses['residual_median_pct']:.2f} / {poses['residual_max_pct']:.2f}",
+          f"{poses['rotation_median_deg']:.2f} / {poses['rotation_max_deg']:.2f}"]]))  # fmt: skip
+    report.append(f"\nThe camera COLMAP recovered: {res['camera']}.\n")
+    report.append("\nSplit written into the capture's transforms.json (horns' own): "
+                  + ", ".join(f"{k} {v}" for k, v in split.items()) + ".\n")  # fmt: skip
+    report.append("\n## Training on the recovered and on the given poses (ns-train, then ns-eval on the same photos)\n")
+    report.append(markdown_table(
+        ["poses", "train wall s", "eval wall s", "test PSNR", "SSIM", "views"],
+        [[tag, fmt(times[f"train_{tag}"], 0), fmt(times[f"eval_{tag}"], 0), fmt(scores[tag]["psnr"], 3),
+          fmt(scores[tag]["ssim"], 3), split["test_filenames"]] for tag in scores]))  # fmt: skip
+    report.append("\n## Videos and exports on the recovered poses' run\n")
+    rows = []
+    for command, name, wall in res["after"]:
+        if name in res["videos"]:
+            (frames, w, h), (same, turned) = res["videos"][name]
+            what = (f"{frames} frames of {w}x{h}; first frame vs photo {same:.2f} dB, vs the photo turned 180 deg "
+                    f"{turned:.2f} dB: {'upright' if same > turned else 'UPSIDE DOWN'}")  # fmt: skip
+        elif name == "point_cloud.ply":
+            what = f"{res['num_points']} points; 2-98 % box {res['box'][0]} .. {res['box'][1]}"
+        else:
+            what = f"{res['faces'][name]} faces"
+        rows.append([command, name, what, fmt(wall, 0)])
+    report.append(markdown_table(["command", "file", "result", "wall s (each start-up ~10 s)"], rows))
+    report.append(f"\nThe first eval photo the videos are compared with: `{res['photo'].name}`.\n")
+    text = "".join(report)
+    write_text(out, text)
+    return text
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -226,106 +349,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     facts = provenance.facts()
     given = (args.data_root / "horns").resolve()
-    out = args.out.resolve()
     if shutil.which("colmap") is None:
         raise SystemExit("colmap is not on PATH: apt-get install -y colmap (ns-process-data runs it)")
     work = args.work_dir.resolve()
     if work.exists():
         shutil.rmtree(work)
     (work / "photos").mkdir(parents=True)
-    logs = work / "logs"
     photos = sorted((given / "images_8").glob("*.png"))
     for p in photos:
         shutil.copy2(p, work / "photos" / p.name)
-    names = frame_names(photos)
-    times: Dict[str, float] = {}
-    report: List[str] = []
     try:
-        times["process"] = run([ns("ns-process-data"), "images", "--data", "photos", "--output-dir", "capture",
-                                "--matching-method", "exhaustive", "--no-gpu"], work, logs / "process.log")  # fmt: skip
-        registered = check_frames(photos, work / "capture", names)
-        poses = compare_poses(work / "capture", given, names)
-        split = give_split(work / "capture", given, names)
-        runs = {"colmap": work / "capture", "given": given}
-        scores = {}
-        for tag, data in runs.items():
-            times[f"train_{tag}"] = run([ns("ns-train"), "poro-nerfacto", "--data", data, "--output-dir", "outputs",
-                                         "--experiment-name", "capture", "--timestamp", tag, "--vis", "tensorboard",
-                                         "--max-num-iterations", args.steps, "--steps-per-save", args.steps],
-                                        work, logs / f"train_{tag}.log")  # fmt: skip
-            config = work / "outputs" / "capture" / "poro-nerfacto" / tag / "config.yml"
-            times[f"eval_{tag}"] = run([ns("ns-eval"), "--load-config", config, "--output-path", f"eval_{tag}.json"],
-                                       work, logs / f"eval_{tag}.log")  # fmt: skip
-            scores[tag] = json.loads((work / f"eval_{tag}.json").read_text())["results"]
-        config = work / "outputs" / "capture" / "poro-nerfacto" / "colmap" / "config.yml"
-        down = ["--downscale-factor", args.downscale]
-        after: List[Tuple[str, str, float]] = []
-        videos = {
-            "interp.mp4": [ns("ns-render"), "interpolate", "--load-config", config, "--output-path", "renders/interp.mp4",
-                           "--pose-source", "eval", "--interpolation-steps", 4, "--frame-rate", 8, *down],
-            "spiral.mp4": [ns("ns-render"), "spiral", "--load-config", config, "--output-path", "renders/spiral.mp4",
-                           "--seconds", 3, "--frame-rate", 8, *down],
-        }  # fmt: skip
-        for name, cmd in videos.items():
-            after.append((f"ns-render {cmd[1]}", name, run(cmd, work, logs / f"{name}.log")))
-        wall = run([sys.executable, "-m", "poro_nerfstudio.camera_path", "--load-config", config, "--output-path",
-                    "spiral_path.json", "--kind", "spiral", "--seconds", 3, "--frame-rate", 8], work,
-                   logs / "camera_path.log")  # fmt: skip
-        wall += run([ns("ns-render"), "camera-path", "--load-config", config, "--camera-path-filename", "spiral_path.json",
-                     "--output-path", "renders/path.mp4", *down], work, logs / "path.mp4.log")  # fmt: skip
-        after.append(("camera_path --kind spiral, then ns-render camera-path", "path.mp4", wall))
-        wall = run([ns("ns-export"), "pointcloud", "--load-config", config, "--output-dir", "exports/pc",
-                    "--num-points", 50000, "--normal-method", "open3d"], work, logs / "pointcloud.log")  # fmt: skip
-        after.append(("ns-export pointcloud", "point_cloud.ply", wall))
-        box_min, box_max, num_points = cloud_box(work / "exports/pc/point_cloud.ply")
-        box = ["--bounding-box-min", *box_min, "--bounding-box-max", *box_max]
-        wall = run([ns("ns-export"), "tsdf", "--load-config", config, "--output-dir", "exports/tsdf", "--texture-method",
-                    "tsdf", *down, *box], work, logs / "tsdf.log")  # fmt: skip
-        after.append(("ns-export tsdf", "tsdf_mesh.ply", wall))
-        wall = run([ns("ns-export"), "poisson", "--load-config", config, "--output-dir", "exports/poisson",
-                    "--num-points", 50000, "--normal-method", "open3d", "--texture-method", "point_cloud", *box],
-                   work, logs / "poisson.log")  # fmt: skip
-        after.append(("ns-export poisson", "poisson_mesh.ply", wall))
-        photo = first_eval_photo(work, config)
+        res = run_recipe(work, given, photos, args.steps, args.downscale)
     except StepFailed as e:
         print(e, file=sys.stderr)
         return 1
-
-    facts = provenance.finish(facts)
-    report.append(markdown_header("A user's own capture: horns' photos through ns-process-data, then poro-nerfacto",
-                                  facts, [f"work folder: `{work}` (logs under `logs/`)",
-                                          f"{args.steps} training steps per run, one run at a time"]))  # fmt: skip
-    report.append("\n## ns-process-data\n")
-    report.append(markdown_table(
-        ["photos", "registered", "wall s", "centre residual after a similarity fit, median / max (% of spread)",
-         "rotation difference, median / max (deg)"],
-        [[len(photos), registered, fmt(times["process"], 0),
-          f"{poses['residual_median_pct']:.2f} / {poses['residual_max_pct']:.2f}",
-          f"{poses['rotation_median_deg']:.2f} / {poses['rotation_max_deg']:.2f}"]]))  # fmt: skip
-    report.append(f"\nSplit written into the capture's transforms.json (horns' own): "
-                  + ", ".join(f"{k} {v}" for k, v in split.items()) + ".\n")  # fmt: skip
-    report.append("\n## Training on the recovered and on the given poses (ns-train, then ns-eval on the same photos)\n")
-    report.append(markdown_table(
-        ["poses", "train wall s", "eval wall s", "test PSNR", "SSIM", "views"],
-        [[tag, fmt(times[f"train_{tag}"], 0), fmt(times[f"eval_{tag}"], 0), fmt(scores[tag]["psnr"], 3),
-          fmt(scores[tag]["ssim"], 3), split["test_filenames"]] for tag in runs]))  # fmt: skip
-    report.append("\n## Videos and exports on the recovered poses' run\n")
-    rows = []
-    for command, name, wall in after:
-        if name.endswith(".mp4"):
-            frames, w, h = video_facts(work / "renders" / name)
-            same, turned = upright(first_frame(work / "renders" / name), photo)
-            what = (f"{frames} frames of {w}x{h}; first frame vs photo {same:.2f} dB, vs the photo turned 180 deg "
-                    f"{turned:.2f} dB: {'upright' if same > turned else 'UPSIDE DOWN'}")  # fmt: skip
-        elif name == "point_cloud.ply":
-            what = f"{num_points} points; 2-98 % box {box_min} .. {box_max}"
-        else:
-            what = f"{faces(next((work / 'exports').rglob(name)))} faces"
-        rows.append([command, name, what, fmt(wall, 0)])
-    report.append(markdown_table(["command", "file", "result", "wall s (with ~10 s start-up)"], rows))
-    report.append(f"\nThe first eval photo the videos are compared with: `{photo.name}`.\n")
-    write_text(out, "".join(report))
-    print("".join(report))
+    print(write_report(args.out.resolve(), provenance.finish(facts), work, args.steps, len(photos), res))
     return 0
 
 

@@ -62,6 +62,44 @@ def test_give_split_writes_the_given_split_in_frame_names(tmp_path: Path):
     assert meta["frames"] == [{"file_path": "images/frame_00001.png"}]
 
 
+def _rotation(axis, angle: float) -> np.ndarray:
+    axis = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+
+
+def test_compare_poses_undoes_a_similarity_and_measures_what_is_left(tmp_path: Path):
+    """Recovered poses = the given ones in another frame (scale, rotation, shift), one camera turned by 2 degrees:
+    the centres fit exactly and the turned camera is the only rotation difference. Fails on a transposed rotation
+    or the fit applied to the wrong side."""
+    rng = np.random.default_rng(1)
+    given, capture = tmp_path / "given", tmp_path / "capture"
+    given.mkdir(), capture.mkdir()
+    scale, rot, shift = 0.3, _rotation([1, 2, 3], 0.9), np.array([0.5, -1.0, 2.0])
+    ref, rec = [], []
+    for i in range(8):
+        c2w = np.eye(4)
+        c2w[:3, :3], c2w[:3, 3] = _rotation(rng.normal(size=3), rng.uniform(0, 3)), rng.normal(size=3) * 4
+        back = np.eye(4)  # the given pose seen in the recovered frame: x_rec = R^T (x_given - t) / s
+        back[:3, :3] = rot.T @ c2w[:3, :3] @ (_rotation([0, 1, 0], np.radians(2.0)) if i == 5 else np.eye(3))
+        back[:3, 3] = rot.T @ (c2w[:3, 3] - shift) / scale
+        ref.append({"file_path": f"images_8/p{i}.png", "transform_matrix": c2w.tolist()})
+        rec.append({"file_path": f"images/frame_{i + 1:05d}.png", "transform_matrix": back.tolist()})
+    (given / "transforms.json").write_text(json.dumps({"frames": ref}))
+    (capture / "transforms.json").write_text(json.dumps({"frames": rec}))
+    names = own_capture.frame_names([Path(f"p{i}.png") for i in range(8)])
+    got = own_capture.compare_poses(capture, given, names)
+    assert got["cameras"] == 8
+    assert got["residual_max_pct"] < 1e-9
+    assert got["rotation_median_deg"] < 1e-4  # arccos near 1: ~1e-6 deg of rounding
+    assert got["rotation_max_deg"] == pytest.approx(2.0, abs=1e-4)
+
+
+def test_obb_args_describe_the_axis_aligned_box():
+    args = own_capture.obb_args([-1.0, 0.0, 2.0], [3.0, 1.0, 4.0])
+    assert args == ["--obb-center", 1.0, 0.5, 3.0, "--obb-rotation", 0, 0, 0, "--obb-scale", 4.0, 1.0, 2.0]
+
+
 @pytest.mark.skipif(shutil.which("colmap") is None, reason="ns-process-data needs COLMAP: apt-get install -y colmap")
 @pytest.mark.skipif(not (HORNS / "images_8").is_dir(), reason=f"needs the shared data: {HORNS}")
 def test_own_photos_through_process_data_train_and_eval(tmp_path: Path):

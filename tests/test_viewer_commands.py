@@ -45,11 +45,19 @@ def wait_for_page(port: int, proc: subprocess.Popen, timeout: float = 120.0) -> 
 
 
 def start(cmd: list, log: Path, cwd: Path) -> subprocess.Popen:
-    f = open(log, "w")
-    proc = subprocess.Popen([str(c) for c in cmd], cwd=cwd, stdout=f, stderr=subprocess.STDOUT,
-                            env=dict(os.environ, PYTHONWARNINGS="ignore"))  # fmt: skip
+    """``cmd`` in ``cwd``, its output to ``log`` (the child holds the file; this process closes its copy)."""
+    with open(log, "w") as f:
+        proc = subprocess.Popen([str(c) for c in cmd], cwd=cwd, stdout=f, stderr=subprocess.STDOUT,
+                                env=dict(os.environ, PYTHONWARNINGS="ignore"))  # fmt: skip
     proc.log_path = log
     return proc
+
+
+def stop(proc: subprocess.Popen) -> None:
+    """Kill ``proc`` if it still runs, and reap it."""
+    if proc.poll() is None:
+        proc.kill()
+    proc.wait(timeout=30)
 
 
 def read_log(proc: subprocess.Popen) -> str:
@@ -69,10 +77,13 @@ def trained_with_viewer(tmp_path_factory) -> Path:
         page = wait_for_page(port, proc)
         assert "<html" in page.lower(), f"the viewer's port answered, but not with its page: {page[:200]!r}"
         (out / "page_served_during_training").write_text(str(proc.poll() is None))
-        rc = proc.wait(timeout=600)  # poro-nerfacto sets --viewer.quit-on-train-completion: no Ctrl-C needed
+        try:
+            rc = proc.wait(timeout=300)  # poro-nerfacto sets --viewer.quit-on-train-completion: no Ctrl-C needed
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"ns-train --vis viewer did not exit within 300 s of serving its page (waiting for Ctrl-C "
+                        f"after the last step?):\n{read_log(proc)}")  # fmt: skip
     finally:
-        if proc.poll() is None:
-            proc.kill()
+        stop(proc)
     assert rc == 0, f"ns-train --vis viewer+tensorboard exited {rc}:\n{read_log(proc)}"
     return out / "mic" / "poro-nerfacto" / "run"
 
@@ -110,5 +121,4 @@ def test_ns_viewer_serves_a_finished_run(trained_with_viewer: Path, tmp_path: Pa
         time.sleep(2)
         assert proc.poll() is None, f"ns-viewer exited {proc.returncode} after serving its page:\n{read_log(proc)}"
     finally:
-        proc.kill()
-        proc.wait(timeout=30)
+        stop(proc)

@@ -1,4 +1,5 @@
-"""``ns-viewer`` with a log of every frame it renders, for ``viewer_check.py`` (the browser test).
+"""``ns-viewer`` (or ``ns-train``'s viewer) with a log of every frame it renders, for ``viewer_check.py`` (the
+browser test).
 
 Runs nerfstudio's own ``ns-viewer`` entry point (same arguments) with three hooks, none of which changes what the
 viewer draws:
@@ -62,7 +63,9 @@ def send_output(self, outputs, static_render=True):
         wall=time.time(),
     )
     if frame.get("state") == "high" and frame["output"] == "rgb":
-        np.save(LOG.parent / "last_high_rgb.npy", rgb.float().cpu().numpy())
+        partial = LOG.parent / "last_high_rgb.partial.npy"  # then renamed: a reader never sees half a file
+        np.save(partial, rgb.float().cpu().numpy())
+        os.replace(partial, LOG.parent / "last_high_rgb.npy")
     _log(frame)
 
 

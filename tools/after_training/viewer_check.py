@@ -207,7 +207,7 @@ def main() -> None:
     work = Path(tempfile.mkdtemp(prefix="viewer_check_"))
     log = work / "frames.jsonl"
     port, devtools_port = free_port(), free_port()
-    env = dict(os.environ, VIEWER_FRAME_LOG=str(log))
+    env = dict(os.environ, VIEWER_FRAME_LOG=str(log), PYTHONUNBUFFERED="1")  # unbuffered: the step lines as printed
     t_start = time.time()
     if args.train is None:
         what = "ns-viewer"
@@ -276,7 +276,8 @@ def main() -> None:
             "a blank white canvas vs photo, PSNR on the object (for scale)": psnr(np.ones_like(seen), photo_rgb, mask),
         }
         lines.append(f"- browser window {args.window}, canvas {box[2] - box[0]}x{box[3] - box[1]} px; "
-                     f"resting frame {high['width']}x{high['height']} px")  # fmt: skip
+                     f"resting frame at the eval camera {high['width']}x{high['height']} px, model time "
+                     f"{high['render_s']:.2f} s")  # fmt: skip
         lines += [f"- {k}: {v:.2f} dB" for k, v in checks.items()]
         shot.save(args.screenshot, quality=85) if args.screenshot.suffix.lower() in (".jpg", ".jpeg") else shot.save(
             args.screenshot, optimize=True
@@ -341,7 +342,7 @@ def main() -> None:
                 f"{statistics.median(f['send_s'] for f in moving) * 1000:.0f} ms"
             )
         lines.append(f"- resting frame after the drag: {final['width']}x{final['height']}, model time "
-                     f"{final['render_s']:.2f} s")  # fmt: skip
+                     f"{final['render_s']:.2f} s (the drag turned the camera: another view than the eval camera's)")
 
         # the resting frame at a 200 px "Max res"
         n = len(read_frames(log))
