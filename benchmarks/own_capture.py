@@ -37,6 +37,7 @@ Writes the Markdown report ``--out`` (default ``benchmarks/results/own_capture_h
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import shutil
 import subprocess
@@ -123,12 +124,12 @@ def compare_poses(capture: Path, given: Path, names: Dict[str, str]) -> Dict[str
     ref = {names[Path(f["file_path"]).name]: np.array(f["transform_matrix"]) for f in
            json.loads((given / "transforms.json").read_text())["frames"]}  # fmt: skip
     keys = sorted(ref)
+    if len(keys) < 3:
+        raise StepFailed(f"a similarity fit needs 3 or more cameras, got {len(keys)}")
     src = np.stack([rec[k][:3, 3] for k in keys])
     dst = np.stack([ref[k][:3, 3] for k in keys])
     scale, rot, shift = umeyama(src, dst)
     residual = np.linalg.norm(scale * src @ rot.T + shift - dst, axis=1)
-    if len(keys) < 3:
-        raise StepFailed(f"a similarity fit needs 3 or more cameras, got {len(keys)}")
     spread = max(np.linalg.norm(dst[i] - dst[j]) for i in range(len(dst)) for j in range(i))
     angles = []
     for k in keys:
@@ -190,20 +191,14 @@ def upright(frame: np.ndarray, photo_path: Path) -> Tuple[float, float]:
 
 def first_eval_photo(work: Path, config: Path) -> Path:
     """The photo of the run's first eval camera (the start of ns-render's interpolate and spiral paths)."""
-    import os
-
     import yaml
 
     cfg = yaml.load(config.read_text(), Loader=yaml.Loader)
     parser = cfg.pipeline.datamanager.dataparser
     if cfg.pipeline.datamanager.data is not None:  # ns-train --data sets the datamanager's, which wins
         parser.data = cfg.pipeline.datamanager.data
-    here = os.getcwd()
-    os.chdir(work)  # the config's data path is relative to the folder ns-train ran in
-    try:
+    with contextlib.chdir(work):  # the config's data path is relative to the folder ns-train ran in
         outputs = parser.setup().get_dataparser_outputs(split="test")
-    finally:
-        os.chdir(here)
     path = Path(outputs.image_filenames[0])
     return path if path.is_absolute() else work / path
 

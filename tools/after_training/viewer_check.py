@@ -362,9 +362,9 @@ def main() -> None:
         else:
             lines.append("- found no Max res box to type into")
         if args.train is not None:
-            step_end = training_step(work / "viewer.log")
+            step_end, connected_s = training_step(work / "viewer.log"), time.time() - t_open
             lines.append(f"- while the browser was connected: training went from step {step_open} to {step_end} in "
-                         f"{time.time() - t_open:.0f} s, {(step_end - step_open) / (time.time() - t_open):.2f} "
+                         f"{connected_s:.0f} s, {(step_end - step_open) / connected_s:.2f} "
                          "steps/s (the viewer renders under the training lock: frames and steps take turns)")  # fmt: skip
         if server.poll() is not None:
             failures.append(f"{what} exited ({server.returncode}) before the checks ended"
