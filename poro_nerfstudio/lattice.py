@@ -81,6 +81,14 @@ class Lattice:
         t0_64 = self.t0.to(torch.float64)
         return torch.where(t0_64 > t, 0.0, torch.floor((t - t0_64) / self.delta0) + 1)
 
+    def subset(self, ray: Int[Tensor, "m"]) -> "Lattice":
+        """The lattice of the rays ``ray`` (repeats allowed): every per-ray tensor gathered, so ``subset(ray)``'s ray
+        ``i`` is this lattice's ray ``ray[i]`` bit for bit."""
+        sub = Lattice.__new__(Lattice)
+        for name, value in vars(self).items():
+            setattr(sub, name, value.index_select(0, ray) if isinstance(value, Tensor) else value)
+        return sub
+
     def gather(self, ray: Int[Tensor, "m"]) -> Tuple[Tensor, ...]:
         """The lattice parameters of the rays ``ray``, for :meth:`at`."""
         t0 = self.t0.index_select(0, ray)

@@ -127,6 +127,18 @@ horns at 8 and 2 at 4, and 8 marched faster than 4 (horns' 120 s run: a 200-px v
 training rays 29-31 against 35-40 ms; docs/performance_notes.md). Larger factors are not measured."""
 
 
+def march_lattice(t_min: Tensor, t_max: Tensor, delta0: float, jitter, cone_angle: float = 0.0,
+                  shell_start: Optional[Tensor] = None, shell_cone_angle: float = 0.0) -> Tuple[Lattice, Tensor]:
+    """The rays' lattice as :func:`march_rays` lays it (its arguments, already validated) and which rays are marched
+    at all (``t_max > t_min``): shared with :func:`poro_nerfstudio.projected_march.march_image`, so both step on the
+    same ``t_k``."""
+    valid = t_max > t_min
+    offsets = _offsets(jitter, t_min.shape[0], t_min)
+    lattice = Lattice(torch.where(valid, t_min, 0.0) + offsets * float(delta0), float(delta0), float(cone_angle),
+                      shell_start if shell_cone_angle > 0 else None, float(shell_cone_angle))
+    return lattice, valid
+
+
 def coarse_factor(grid: OccupancyGrid, delta0: float, cone_angle: float = 0.0) -> int:
     """Fine cells per coarse cell of the coarse pass: with uniform steps,
     :func:`~poro_nerfstudio.coarse_table.coarse_factor_for` of the lattice steps per level-0 fine cell,
@@ -274,13 +286,9 @@ def march_rays(
     num_rays = rays_o.shape[0]
     delta0 = float(delta0)
     cone_angle = float(cone_angle)
-    offsets = _offsets(jitter, num_rays, t_min)
+    lattice, valid = march_lattice(t_min, t_max, delta0, jitter, cone_angle, shell_start, shell_cone_angle)
     if num_rays == 0:
         return _empty(t_min)
-
-    valid = t_max > t_min
-    lattice = Lattice(torch.where(valid, t_min, 0.0) + offsets * delta0, delta0, cone_angle,
-                      shell_start if shell_cone_angle > 0 else None, float(shell_cone_angle))
     k_lo, k_hi = _step_range(rays_o, rays_d, t_min, t_max, valid, lattice, grid)
 
     factor = coarse_factor(grid, delta0, cone_angle) if grid is not None else None

@@ -17,6 +17,7 @@ One training step, for a batch of rays:
 from __future__ import annotations
 
 import threading
+import time
 from dataclasses import dataclass
 from typing import Dict, List, Optional, Tuple
 
@@ -42,11 +43,26 @@ from poro_nerfstudio.marching import march_rays
 from poro_nerfstudio.model_config import PoroNerfactoModelConfig
 from poro_nerfstudio.occupancy import OccupancyGrid
 from poro_nerfstudio.packed_samples import PackedSamples
-from poro_nerfstudio.sample_selection import select_and_evaluate, select_samples, thin_samples
+from poro_nerfstudio.preview_volume import PreviewVolume, subdivision_for
+from poro_nerfstudio.projected_march import PinholeImage, march_image, pinhole_rays
+from poro_nerfstudio.sample_selection import select_and_evaluate, select_for_shading, select_samples, thin_samples
 from poro_nerfstudio.transmittance import weights_from_logits_packed
 from poro_nerfstudio.viewer_frame import check_interrupt, current_viewer_frame, interrupts_between_chunks
 
 DEFAULT_NEAR_PLANE = 0.05  # world units: the floor of the near plane, nerfacto's value
+
+REBAKE_AFTER = 10.0
+"""A stale preview bake is retaken once this many times its own cost has passed since it was taken (so rebaking
+takes at most ~1/10 of the viewer's time while training changes the grid)."""
+
+PREVIEW_MIN_WEIGHT = 1e-2
+"""A moving frame that looks up the bake runs the colour head only on samples of this weight or more (and each ray's
+largest), the others' weight going to their ray's kept samples (:func:`select_for_shading`): on the bundled mic's
+200x200 preview it halves the colour head's samples (docs/after_training.md)."""
+
+IMAGE_MARCH_PAIRS_PER_RAY = 16
+"""A moving frame marches from the occupied cells (:func:`march_image`) while their footprints hold at most this
+many (cell, pixel) pairs per ray, else ray by ray; ``march_rays`` tries ~75 candidate steps per ray on the mic."""
 
 
 @dataclass(frozen=True)
@@ -57,6 +73,10 @@ class _Preview:
     """The march's step and cone angles are this many times the exact render's."""
     normals: bool
     """Whether to compute the "normals" output (it is shown)."""
+    volume: Optional[PreviewVolume] = None
+    """The baked field the samples look up instead of evaluating the field, or None (the field)."""
+    image: Optional[PinholeImage] = None
+    """The frame's pixel grid when its rays are marched as one image (:func:`march_image`), or None (in chunks)."""
 
 
 _PREVIEW = threading.local()  # .settings: the _Preview of the frame this thread renders, or None (exact)
@@ -251,12 +271,16 @@ class PoroNerfactoModel(Model):
             bg = "black"  # last_sample: replaced by the samples' colours in get_outputs; black for rays with none
         return compositing.get_background_color(bg, (num_rays, 3), device).expand(num_rays, 3)
 
+    @torch.no_grad()
     def get_outputs_for_camera(self, camera: Cameras, obb_box=None) -> Dict[str, Tensor]:
         """nerfstudio's whole-image render. A viewer's moving frame (:mod:`poro_nerfstudio.viewer_frame`: the small
         preview it draws while the camera moves, replaced by the exact frame once it rests) is marched
-        ``viewer_preview_step`` times coarser and computes "normals" only if the viewer shows them; every other
-        caller, and the resting frame, gets the exact render. Viewer frames run on ``viewer_threads`` torch threads,
-        without the viewer's per-line interrupt tracer: it is checked once per chunk instead
+        ``viewer_preview_step`` times coarser and computes "normals" only if the viewer shows them; when the field
+        fits the bake (``viewer_bake_vertices``, :mod:`poro_nerfstudio.preview_volume`), its samples look the bake up
+        instead of evaluating the field, samples below :data:`PREVIEW_MIN_WEIGHT` skip the colour head, and a
+        pinhole frame is marched from its occupied cells in one chunk (:mod:`poro_nerfstudio.projected_march`).
+        Every other caller, and the resting frame, gets the exact render. Viewer frames run on ``viewer_threads``
+        torch threads, without the viewer's per-line interrupt tracer: it is checked once per chunk instead
         (:func:`~poro_nerfstudio.viewer_frame.interrupts_between_chunks`)."""
         frame = current_viewer_frame()
         if frame is None:
@@ -267,11 +291,47 @@ class PoroNerfactoModel(Model):
         with interrupts_between_chunks():  # the viewer's line tracer off; get_outputs checks once per chunk
             if not frame.moving:
                 return super().get_outputs_for_camera(camera, obb_box=obb_box)
-            _PREVIEW.settings = _Preview(step_scale=self.viewer_preview_step, normals="normals" in frame.shown)
+            # With a bake the grid is sparse, and the frame is marched from its occupied cells (march_image).
+            volume = self._preview_volume()
+            image = PinholeImage.from_camera(camera) if volume is not None and obb_box is None else None
+            _PREVIEW.settings = _Preview(step_scale=self.viewer_preview_step, normals="normals" in frame.shown,
+                                         volume=volume, image=image)
             try:
+                if image is not None:  # one chunk of the image's own rays (pinhole_rays: nerfstudio's, faster)
+                    origins, directions = pinhole_rays(image)
+                    bundle = RayBundle(origins=origins.view(image.height, image.width, 3),
+                                       directions=directions.view(image.height, image.width, 3),
+                                       pixel_area=torch.ones(image.height, image.width, 1, device=origins.device),
+                                       camera_indices=torch.zeros(image.height, image.width, 1, dtype=torch.long,
+                                                                  device=origins.device))
+                    return self.get_outputs_for_camera_ray_bundle(bundle)
                 return super().get_outputs_for_camera(camera, obb_box=obb_box)
             finally:
                 _PREVIEW.settings = None
+
+    def get_outputs_for_camera_ray_bundle(self, camera_ray_bundle: RayBundle) -> Dict[str, Tensor]:
+        """nerfstudio's chunked whole-image render, except a moving frame marched as one image: one chunk."""
+        preview = self._preview()
+        if preview is None or preview.image is None:
+            return super().get_outputs_for_camera_ray_bundle(camera_ray_bundle)
+        height, width = camera_ray_bundle.origins.shape[:2]
+        outputs = self.forward(ray_bundle=camera_ray_bundle.flatten().to(self.device))
+        return {k: v.view(height, width, -1) for k, v in outputs.items() if isinstance(v, Tensor)}
+
+    def _preview_volume(self) -> Optional[PreviewVolume]:
+        """The bake moving frames look up (``viewer_bake_vertices``), taken or retaken here when due; None when off or
+        too large for the budget."""
+        budget = self.config.viewer_bake_vertices
+        if budget <= 0 or not self.config.skip_empty_space:  # without the grid, samples fall in cells never baked
+            return None
+        volume, now = getattr(self, "_volume", None), time.monotonic()
+        if volume is not None and (volume.is_current() or now - self._volume_taken < REBAKE_AFTER * volume.bake_seconds):
+            return volume
+        grid = self.occupancy_grid
+        subdivisions = subdivision_for(int(grid.binaries.sum()), budget)
+        volume = PreviewVolume.bake(self.field.logits_and_features, grid, subdivisions) if subdivisions else None
+        self._volume, self._volume_taken = volume, now
+        return volume
 
     @staticmethod
     def _preview() -> Optional[_Preview]:
@@ -287,12 +347,12 @@ class PoroNerfactoModel(Model):
         rays_d = ray_bundle.directions.reshape(-1, 3)
         camera_indices = ray_bundle.camera_indices.reshape(-1) if ray_bundle.camera_indices is not None else None
         marched = self._march(rays_o, rays_d)
-        samples, logits, geo_features = self._select_and_evaluate(marched)
+        samples, logits, geo_features, weights = self._select_and_evaluate(marched)
         colour_logits = self.field.colour_logits(
             geo_features, rays_d[samples.ray_indices],
             camera_indices[samples.ray_indices] if camera_indices is not None else None,
         )
-        outputs = self._composite(samples, logits, colour_logits)
+        outputs = self._composite(samples, logits, colour_logits, weights)
         weights, accumulation = outputs["samples"]["weights"], outputs["accumulation"]
         outputs.update(diagnostics.sample_counts(marched, samples, weights, accumulation))
         if not self.training and self.eval_normals:
@@ -319,11 +379,18 @@ class PoroNerfactoModel(Model):
         if shell > 0:  # coarser steps once a ray has left the field's cube (level 0 of the grid)
             _, t_exit, in_cube = ray_aabb_intersect(rays_o, rays_d, self.occupancy_grid.aabbs[0])
             shell_start = torch.where(in_cube, t_exit, t_min)
-        t_starts, t_ends, ray_indices = march_rays(
-            rays_o, rays_d, t_min, t_max, self.delta0 * scale,
-            grid=self.occupancy_grid if self.config.skip_empty_space else None, jitter=jitter,
-            cone_angle=self.cone_angle * scale, shell_start=shell_start, shell_cone_angle=shell * scale,
-        )
+        marched = None
+        if preview is not None and preview.image is not None:  # the viewer's frame, all of it (no chunks)
+            marched = march_image(rays_o, rays_d, t_min, t_max, self.delta0 * scale, self.occupancy_grid, preview.image,
+                                  cone_angle=self.cone_angle * scale, shell_start=shell_start,
+                                  shell_cone_angle=shell * scale, max_pairs=IMAGE_MARCH_PAIRS_PER_RAY * num_rays)
+        if marched is None:
+            marched = march_rays(
+                rays_o, rays_d, t_min, t_max, self.delta0 * scale,
+                grid=self.occupancy_grid if self.config.skip_empty_space else None, jitter=jitter,
+                cone_angle=self.cone_angle * scale, shell_start=shell_start, shell_cone_angle=shell * scale,
+            )
+        t_starts, t_ends, ray_indices = marched
         marched = PackedSamples(rays_o, rays_d, ray_indices, t_starts, t_ends, t_ends - t_starts)
         thinned = thin_samples(ray_indices, t_starts, t_ends, num_rays, self.max_samples_per_ray, jitter=self.training)
         if thinned is None:
@@ -333,23 +400,35 @@ class PoroNerfactoModel(Model):
         return PackedSamples(rays_o, rays_d, ray_indices[rep], t_starts, t_ends, deltas, marched.t_mids[rep],
                              marched_ray_indices=ray_indices)
 
-    def _select_and_evaluate(self, samples: PackedSamples) -> Tuple[PackedSamples, Tensor, Tensor]:
+    def _select_and_evaluate(self, samples: PackedSamples) -> Tuple[PackedSamples, Tensor, Tensor, Optional[Tensor]]:
         """Steps 3-4: early termination by a no-grad pass in rounds, then the field at the survivors: evaluated again
-        with autograd when it is on (training), the pass's own outputs when it is off (rendering)."""
+        with autograd when it is on (training), the pass's own outputs when it is off (rendering). A moving frame
+        with a bake looks every sample up in it and shades only those of weight :data:`PREVIEW_MIN_WEIGHT` or more,
+        with the weights that keep each ray's accumulation (:func:`select_for_shading`); the last return value is
+        those weights, else None (the composite computes them from the logits)."""
         criteria = dict(early_stop_eps=self.config.early_stop_eps, min_weight=self.min_weight)
         args = (samples.positions, samples.ray_indices, samples.num_rays, samples.deltas, self.delta0)
         if not torch.is_grad_enabled():
+            preview = None if self.training else self._preview()
+            if preview is not None and preview.volume is not None:
+                criteria["min_weight"] = max(self.min_weight, PREVIEW_MIN_WEIGHT)
+                keep, logits, geo_features, weights = select_for_shading(preview.volume.lookup, *args, **criteria)
+                return samples.subset(keep), logits, geo_features, weights
             keep, logits, geo_features = select_and_evaluate(self.field.logits_and_features, *args, **criteria)
-            return samples.subset(keep), logits, geo_features
+            return samples.subset(keep), logits, geo_features, None
         samples = samples.subset(select_samples(self.field.logits, *args, **criteria))
         logits, geo_features = self.field.logits_and_features(samples.positions)
-        return samples, logits, geo_features
+        return samples, logits, geo_features, None
 
-    def _composite(self, samples: PackedSamples, logits: Tensor, colour_logits: Tensor) -> Dict[str, Tensor | dict]:
-        """Step 5: weights, colour over the background, accumulation and depth; and the packed tensors the losses
-        read (``outputs["samples"]``: a dict, so that whole-image rendering does not try to reshape it)."""
+    def _composite(self, samples: PackedSamples, logits: Tensor, colour_logits: Tensor,
+                   weights: Optional[Tensor] = None) -> Dict[str, Tensor | dict]:
+        """Step 5: weights (from the logits, unless given), colour over the background, accumulation and depth; and
+        the packed tensors the losses read (``outputs["samples"]``: a dict, so that whole-image rendering does not
+        try to reshape it)."""
         ray_indices, num_rays = samples.ray_indices, samples.num_rays
-        weights, _ = weights_from_logits_packed(logits, ray_indices, num_rays, deltas=samples.deltas, delta0=self.delta0)
+        if weights is None:
+            weights, _ = weights_from_logits_packed(logits, ray_indices, num_rays, deltas=samples.deltas,
+                                                    delta0=self.delta0)
         colours = torch.sigmoid(colour_logits)
         background = self.background(num_rays, logits.device)
         if self.background_color == "last_sample":  # nerfacto's: the last surviving sample's colour, with gradient

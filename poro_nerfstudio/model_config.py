@@ -249,6 +249,13 @@ class PoroNerfactoModelConfig(ModelConfig):
     skipped unless shown). None: 2 for bounded
     scenes, 1 for unbounded ones. Measured on 200x200 frames (docs/after_training.md, Viewer): at 2, the bundled
     mic and lego_200 render ~2x faster at ~40 dB against the exact frame; horns ~1.3x at 27 dB."""
+    viewer_bake_vertices: int = 2**21
+    """In the viewer's moving frames, look the field up in a bake of it instead of evaluating it at every sample
+    (:mod:`poro_nerfstudio.preview_volume`: the field at the vertices of a sub-lattice of each occupied cell of the
+    occupancy grid, trilinear in between), with at most this many vertices (16 floats each: 64 MiB at the default).
+    The bake is taken at the first moving frame and retaken once the occupancy grid has changed (training) and ten
+    times the last bake's cost has passed. 0, or a grid too occupied to fit ``s = 1``: moving frames evaluate the
+    field. Measured on the bundled mic (docs/after_training.md, Viewer): ``s = 4``, baked in ~1.3 s."""
     viewer_threads: int = 1
     """torch intra-op threads on the viewer's render thread (checked at each frame and set there with
     ``torch.set_num_threads``, which changes that thread's OpenMP team and the default of threads started later; the
@@ -355,6 +362,10 @@ class PoroNerfactoModelConfig(ModelConfig):
                 f"--pipeline.model.hash-anneal-start-levels must be between 1 and --pipeline.model.num-levels "
                 f"({self.num_levels}), got {self.hash_anneal_start_levels}."
             )
+        if isinstance(self.viewer_bake_vertices, bool) or not (
+                isinstance(self.viewer_bake_vertices, int) and self.viewer_bake_vertices >= 0):
+            raise ValueError("--pipeline.model.viewer-bake-vertices must be an int >= 0 (0: no bake), got "
+                             f"{self.viewer_bake_vertices!r}.")
         if not (isinstance(self.viewer_threads, int) and self.viewer_threads >= 0):
             raise ValueError(f"--pipeline.model.viewer-threads must be an integer >= 0 (0: torch's setting), got "
                              f"{self.viewer_threads!r}.")

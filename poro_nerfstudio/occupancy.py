@@ -21,7 +21,7 @@ import math
 from typing import Dict, List, Optional, Tuple
 
 import torch
-from jaxtyping import Bool, Float
+from jaxtyping import Bool, Float, Int
 from torch import Tensor, nn
 
 from poro_nerfstudio.coarse_table import build_coarse_table, padded_coarse_index
@@ -145,6 +145,20 @@ class OccupancyGrid(nn.Module):
         a bool tensor of that shape, True where the point falls in an occupied cell (``False`` outside every level,
         and for NaN).
         """
+        flat, inside = self.cell_index_xyz(xyz)
+        hits = self.binaries.reshape(-1).index_select(0, flat.reshape(-1)).reshape(flat.shape)
+        return hits & inside
+
+    def cell_index_xyz(self, xyz: Tuple[Tensor, Tensor, Tensor]) -> Tuple[Int[Tensor, "*shape"], Bool[Tensor, "*shape"]]:
+        """The cell each point falls in, as an index into ``binaries.reshape(-1)`` (``((l R + i) R + j) R + k`` for
+        cell ``(i, j, k)`` of level ``l``), and whether it falls in any level (where not, the index is meaningless).
+        The lookup of :meth:`occupied_xyz`, which is ``binaries.reshape(-1)[index] & inside``."""
+        flat, inside, _ = self.locate_xyz(xyz)
+        return flat, inside
+
+    def locate_xyz(self, xyz: Tuple[Tensor, Tensor, Tensor]) -> Tuple[Tensor, Tensor, List[Tensor]]:
+        """:meth:`cell_index_xyz`, and each point's continuous cell coordinates at its level (per axis; the cell's
+        integer index is their floor, clamped into ``[0, R - 1]``)."""
         centred = self._centred(xyz)
         level, inside = self._level_of(centred)
         fine = self._fine_coords(centred, level)
@@ -155,8 +169,21 @@ class OccupancyGrid(nn.Module):
         flat = (ix * res + iy) * res + iz
         if level is not None:
             flat += level * self.cells_per_level
-        hits = self.binaries.reshape(-1).index_select(0, flat.reshape(-1)).reshape(flat.shape)
-        return hits & inside
+        return flat, inside, fine
+
+    def cell_boxes(self, cells: Int[Tensor, "n"]) -> Tuple[Float[Tensor, "n 3"], Float[Tensor, "n 3"]]:
+        """The world boxes ``[lo, hi]`` (float64) of cells given as :meth:`cell_index_xyz` indices: cell ``(i, j, k)``
+        of level ``l`` spans ``[i, i + 1) x [j, j + 1) x [k, k + 1)`` in that level's cell coordinates."""
+        res = self.resolution
+        level = torch.div(cells, res**3, rounding_mode="floor")
+        rest = cells - level * res**3
+        ijk = torch.stack([torch.div(rest, res * res, rounding_mode="floor"),
+                           torch.div(rest, res, rounding_mode="floor") % res, rest % res], -1).to(torch.float64)
+        box = self.aabbs[0].to(torch.float64)
+        centre, half = (box[:3] + box[3:]) / 2, (box[3:] - box[:3]) / 2
+        scale = (2.0 ** level.to(torch.float64))[:, None]
+        lo_level, size = centre - half * scale, 2 * half * scale / res
+        return lo_level + ijk * size, lo_level + (ijk + 1) * size
 
     def occupancy_fraction(self) -> float:
         """The fraction of cells marked occupied, over all levels (for logging)."""

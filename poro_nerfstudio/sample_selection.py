@@ -199,6 +199,46 @@ def select_and_evaluate(
     return keep, logits.index_select(0, kept), features.index_select(0, kept)
 
 
+@torch.no_grad()
+def select_for_shading(
+    field_fn: FieldFn, positions, ray_indices, num_rays, deltas, delta0, early_stop_eps=1e-4, min_weight=0.0,
+) -> tuple[Bool[Tensor, "total_samples"], Float[Tensor, "kept"], Float[Tensor, "kept features"], Float[Tensor, "kept"]]:
+    """For a preview: every sample evaluated in one pass (``field_fn`` cheap, a lookup:
+    :class:`~poro_nerfstudio.preview_volume.PreviewVolume`), then the samples worth a colour-head evaluation, with
+    weights that keep each ray's accumulation.
+
+    .. math::
+
+        \text{keep}_i \iff T_i \ge \varepsilon \wedge (w_i \ge w_{min} \vee w_i = \max_{j \in r} w_j), \qquad
+        w'_i = w_i \, \frac{\sum_{j \in r,\ T_j \ge \varepsilon} w_j}{\sum_{j \in r,\ \text{keep}_j} w_j}
+
+    (``T``, ``w`` from every sample's logit, as :func:`select_samples`'s mask with ``w_min = 0``). Unlike that mask,
+    dropping a small weight does not drop its share of the pixel: the kept samples of its ray take it in proportion
+    (so the dropped samples get their ray's weighted-mean kept colour), and every ray with a sample keeps its
+    largest. The accumulation is exactly that of the transmittance cut alone; the colour is off by at most the
+    dropped weight times the colour difference along the ray. (Dropping the small weights outright, the model's
+    ``min_weight``, loses up to ~0.13 of a silhouette pixel's accumulation at ``w_min = 1e-2`` on a ball:
+    tests/test_viewer_frame.py.)
+
+    Returns ``(keep, logits, features, weights)``: the mask over all samples, and the kept samples' outputs and
+    weights ``w'`` in packed order.
+    """
+    logits, features = field_fn(positions)
+    logits = logits.reshape(-1)
+    weights, transmittance = weights_from_logits_packed(logits, ray_indices, num_rays, deltas=deltas, delta0=delta0)
+    alive = transmittance >= early_stop_eps
+    weights = torch.where(alive, weights, 0.0)
+    largest = torch.zeros(num_rays, dtype=weights.dtype, device=weights.device)
+    largest.scatter_reduce_(0, ray_indices, weights, reduce="amax")
+    keep = alive & ((weights >= min_weight) | (weights == largest.index_select(0, ray_indices)))
+    kept = torch.nonzero(keep)[:, 0]
+    kept_rays, kept_weights = ray_indices.index_select(0, kept), weights.index_select(0, kept)
+    total = torch.zeros(num_rays, dtype=weights.dtype, device=weights.device).index_add_(0, ray_indices, weights)
+    shaded = torch.zeros_like(total).index_add_(0, kept_rays, kept_weights)
+    scale = torch.where(shaded > 0, total / torch.where(shaded > 0, shaded, 1.0), 1.0)
+    return keep, logits.index_select(0, kept), features.index_select(0, kept), kept_weights * scale.index_select(0, kept_rays)
+
+
 def _select_in_rounds(fn, positions, ray_indices, num_rays, deltas, delta0, early_stop_eps, min_weight, first_round):
     """The rounds of the module docstring. ``fn`` maps positions to ``(logits, features or None)``; returns the
     mask, every sample's logit (meaningful where evaluated) and, when ``fn`` gives features, every sample's

@@ -37,6 +37,8 @@ LIGHT_MODULES = (
     "total_variation",
     "row_adam",
     "voxel_field",
+    "projected_march",
+    "preview_volume",
 )
 
 

@@ -10,6 +10,7 @@ from poro_nerfstudio.sample_selection import (
     reference_select_samples,
     reference_thin_samples,
     select_and_evaluate,
+    select_for_shading,
     select_samples,
     thin_samples,
 )
@@ -183,3 +184,50 @@ def test_half_precision_positions_select_the_float32_mask(dtype):
     ref = select_samples(half_fn, positions.to(dtype).float(), ray_indices, num_rays, deltas.to(dtype).float(), 0.01,
                          1e-4, 0.0)
     assert (mask != ref).sum().item() <= max(1, ref.numel() // 1000)
+
+
+def reference_select_for_shading(logits, ray_indices, num_rays, deltas, delta0, eps, min_weight):
+    """select_for_shading's mask and weights by a float64 loop over each ray's samples."""
+    keep = torch.zeros(logits.shape[0], dtype=torch.bool)
+    weights = torch.zeros(logits.shape[0], dtype=torch.float64)
+    for r in range(num_rays):
+        idx = torch.nonzero(ray_indices == r)[:, 0].tolist()
+        tau_sum, alive = 0.0, []
+        for i in idx:
+            tau = deltas[i].item() / delta0 * torch.nn.functional.softplus(logits[i].double()).item()
+            t = torch.exp(torch.tensor(-tau_sum, dtype=torch.float64)).item()
+            w = t * -torch.expm1(torch.tensor(-tau, dtype=torch.float64)).item()
+            if t >= eps:
+                alive.append((i, w))
+            tau_sum += tau
+        if not alive:
+            continue
+        largest = max(w for _, w in alive)
+        kept = [(i, w) for i, w in alive if w >= min_weight or w == largest]
+        scale = sum(w for _, w in alive) / sum(w for _, w in kept)
+        for i, w in kept:
+            keep[i], weights[i] = True, w * scale
+    return keep, weights
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("min_weight", [0.0, 1e-2, 0.2])
+def test_select_for_shading_matches_its_loop_and_keeps_each_rays_accumulation(seed, min_weight):
+    positions, ray_indices, num_rays, deltas = packed_rays(seed, num_rays=24, max_len=60)
+    logits_fn, _ = field(scale=4.0, seed=seed)
+    features_fn = lambda x: (logits_fn(x), x * 2)  # noqa: E731
+    keep, logits, features, weights = select_for_shading(features_fn, positions, ray_indices, num_rays, deltas,
+                                                         0.01, early_stop_eps=1e-4, min_weight=min_weight)
+    ref_keep, ref_weights = reference_select_for_shading(logits_fn(positions), ray_indices, num_rays, deltas, 0.01,
+                                                         1e-4, min_weight)
+    assert torch.equal(keep, ref_keep)
+    torch.testing.assert_close(weights.double(), ref_weights[keep], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(logits, logits_fn(positions)[keep])
+    torch.testing.assert_close(features, positions[keep] * 2)
+    # the kept weights carry the accumulation of every sample above the transmittance cut
+    w_all, t_all = weights_from_logits_packed(logits_fn(positions), ray_indices, num_rays, deltas=deltas, delta0=0.01)
+    alive = torch.zeros(num_rays).index_add_(0, ray_indices, torch.where(t_all >= 1e-4, w_all, 0.0))
+    shaded = torch.zeros(num_rays).index_add_(0, ray_indices[keep], weights)
+    torch.testing.assert_close(shaded, alive, rtol=1e-5, atol=1e-6)
+    if min_weight > 0:
+        assert keep.sum() < (t_all >= 1e-4).sum()  # some samples are dropped, so the rescaling is exercised

@@ -20,7 +20,9 @@ import torch
 from torch import Tensor
 
 from benchmarks.bench_render import on_viewer_thread as in_render_thread
+from poro_nerfstudio import model as model_module
 from poro_nerfstudio.geometry import ray_aabb_intersect
+from poro_nerfstudio.projected_march import PinholeImage
 from poro_nerfstudio.viewer_frame import ViewerFrame, current_viewer_frame
 from test_bench_render import small_camera
 from test_model import BOX, DELTA0, BallField, fill_grid, make_model
@@ -98,12 +100,69 @@ def test_a_moving_frame_that_shows_the_normals_computes_them(ball_model):
 
 
 def test_a_preview_step_of_one_renders_moving_frames_exactly():
-    model = make_model(BallField(sharpness=60.0), viewer_preview_step=1.0)
+    model = make_model(BallField(sharpness=60.0), viewer_preview_step=1.0, viewer_bake_vertices=0)
     fill_grid(model, updates=8)
     model.eval()
     exact, preview = exact_and_preview(model, small_camera(), output="normals")
     for key in exact:
         assert torch.equal(preview[key], exact[key]), key
+
+
+def test_a_moving_frame_looks_up_the_bake_and_is_close_to_the_exact_frame(ball_model):
+    """The ball's logit is a cone in ``|x - c|``, not trilinear: the bake differs from the field between its
+    vertices, so the frame changes, by little (the sub-lattice is ~3 delta0 apart)."""
+    model = make_model(BallField(sharpness=60.0), viewer_preview_step=1.0)
+    fill_grid(model, updates=8)
+    model.eval()
+    exact, preview = exact_and_preview(model, small_camera(40))
+    assert model._volume is not None and model._volume.subdivisions == 4
+    assert not torch.equal(preview["accumulation"], exact["accumulation"])
+    assert (preview["rgb"] - exact["rgb"]).abs().mean() < 2e-3
+    assert (preview["accumulation"] - exact["accumulation"]).abs().max() < 0.05
+
+
+def test_the_image_march_and_its_own_rays_change_the_frame_by_rounding_only(ball_model, monkeypatch):
+    """The one-chunk path (pinhole_rays, march_image) against the chunked one (nerfstudio's rays, march_rays), both
+    looking the bake up: the same frame up to float32 rounding of the rays."""
+    camera = small_camera(40)
+    one_chunk = in_render_thread(lambda: ball_model.get_outputs_for_camera(camera), "low_move")
+    monkeypatch.setattr(PinholeImage, "from_camera", classmethod(lambda cls, camera: None))
+    chunked = in_render_thread(lambda: ball_model.get_outputs_for_camera(camera), "low_move")
+    assert one_chunk.keys() == chunked.keys()
+    assert chunked["accumulation"].max() > 0.9
+    for key in ("rgb", "accumulation", "depth"):
+        torch.testing.assert_close(one_chunk[key], chunked[key], rtol=0, atol=1e-4)
+
+
+def test_the_bake_is_reused_until_the_grid_changes_and_its_cost_has_passed(monkeypatch):
+    model = make_model(BallField(sharpness=60.0))
+    fill_grid(model, updates=8)
+    model.eval()
+    frame = lambda: in_render_thread(lambda: model.get_outputs_for_camera(small_camera(8)), "low_move")  # noqa: E731
+    keys = set(model.state_dict())
+    frame()
+    first = model._volume
+    frame()
+    assert model._volume is first  # grid unchanged
+    fill_grid(model, updates=1)  # the grid's update replaces its binaries
+    monkeypatch.setattr(model_module, "REBAKE_AFTER", 1e9)
+    frame()
+    assert model._volume is first  # stale, but its cost has not passed yet
+    monkeypatch.setattr(model_module, "REBAKE_AFTER", 0.0)
+    frame()
+    assert model._volume is not first and model._volume.is_current()
+    assert set(model.state_dict()) == keys  # the bake is never saved
+    in_render_thread(lambda: model.get_outputs_for_camera(small_camera(8)), "high")
+    assert model._volume.is_current()  # the resting frame neither uses nor retakes it
+
+
+def test_no_bake_when_the_budget_is_too_small_or_the_grid_is_off():
+    for config in (dict(viewer_bake_vertices=1000), dict(viewer_bake_vertices=0), dict(skip_empty_space=False)):
+        model = make_model(BallField(sharpness=60.0), **config)
+        fill_grid(model, updates=8)
+        model.eval()
+        in_render_thread(lambda: model.get_outputs_for_camera(small_camera(8)), "low_move")
+        assert getattr(model, "_volume", None) is None, config
 
 
 class ConstantField(BallField):
