@@ -71,9 +71,34 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def wait_http(url: str, timeout: float) -> float:
+def run_root(config_path: Path) -> Path:
+    """The folder ns-train ran in: ns-viewer reads the checkpoints at the config's ``output_dir`` relative to its
+    working directory, so a run trained with a relative ``--output-dir`` is viewed from there (else from here)."""
+    import yaml  # nerfstudio's loader: the config is a pickled-style YAML of its dataclasses
+
+    config = yaml.load(config_path.read_text(), Loader=yaml.Loader)
+    base = Path(config.output_dir) / config.experiment_name / config.method_name / config.timestamp
+    run_dir = config_path.resolve().parent
+    if base.is_absolute() or run_dir.parts[-len(base.parts):] != base.parts:
+        return Path.cwd()
+    return Path(*run_dir.parts[: -len(base.parts)])
+
+
+def server_log_tail(work: Path, lines: int = 15) -> str:
+    text = (work / "viewer.log").read_text(errors="replace") if (work / "viewer.log").exists() else ""
+    return "\n".join(text.splitlines()[-lines:])
+
+
+def check_server(server: subprocess.Popen, work: Path) -> None:
+    """Fail now, with the server's last lines, if it has exited: nothing it was waited for can come."""
+    if server.poll() is not None:
+        raise SystemExit(f"FAIL: the server exited ({server.returncode}); the end of its log:\n{server_log_tail(work)}")
+
+
+def wait_http(url: str, timeout: float, server: subprocess.Popen, work: Path) -> float:
     t0 = time.time()
     while time.time() - t0 < timeout:
+        check_server(server, work)
         try:
             with urllib.request.urlopen(url, timeout=2) as r:
                 if r.status == 200:
@@ -130,9 +155,10 @@ def read_frames(log: Path) -> list[dict]:
     return [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
 
 
-def wait_frame(log: Path, predicate, timeout: float, after: int = 0) -> dict:
+def wait_frame(log: Path, predicate, timeout: float, server: subprocess.Popen, after: int = 0) -> dict:
     t0 = time.time()
     while time.time() - t0 < timeout:
+        check_server(server, log.parent)
         for frame in read_frames(log)[after:]:
             if "state" in frame and predicate(frame):
                 return frame
@@ -211,7 +237,7 @@ def main() -> None:
     t_start = time.time()
     if args.train is None:
         what = "ns-viewer"
-        command = ["--load-config", str(args.load_config)]
+        command = ["--load-config", str(args.load_config.resolve())]
     else:
         what = "ns-train --vis viewer"
         command = ["train", "poro-nerfacto", "--vis", "viewer", "--max-num-iterations", str(args.train),
@@ -220,11 +246,12 @@ def main() -> None:
     server = subprocess.Popen(
         [sys.executable, str(HERE / "timed_viewer.py"), *command, "--viewer.websocket-port", str(port)],
         env=env, stdout=open(work / "viewer.log", "w"), stderr=subprocess.STDOUT, start_new_session=True,
+        cwd=run_root(args.load_config) if args.load_config is not None else None,
     )  # fmt: skip
     browser = None
     lines = []
     try:
-        wait_http(f"http://127.0.0.1:{port}/", 180)
+        wait_http(f"http://127.0.0.1:{port}/", 180, server, work)
         lines.append(f"- {what} served its page (HTTP 200) {time.time() - t_start:.0f} s after it started")
         if args.train is not None:
             while training_step(work / "viewer.log") < args.open_at_step:
@@ -249,7 +276,7 @@ def main() -> None:
             raise SystemExit("FAIL: no WebGL2 in headless chromium (SwiftShader flags ignored?)")
 
         # 3. the resting frame, compared with the photo and with what the server sent
-        high = wait_frame(log, lambda f: f["state"] == "high" and f["output"] == "rgb", 300)
+        high = wait_frame(log, lambda f: f["state"] == "high" and f["output"] == "rgb", 300, server)
         time.sleep(3)  # the JPEG's trip to the page and its upload to WebGL
         camera = next(r for r in read_frames(log) if "camera_image" in r)
         shot = dt.screenshot()
@@ -301,7 +328,8 @@ def main() -> None:
             if not dt.js(PICK_OPTION % json.dumps("depth")):
                 failures.append("could not pick 'depth' in the dropdown")
             else:
-                depth_frame = wait_frame(log, lambda f: f["output"] == "depth" and f["state"] == "high", 120, after=n)
+                depth_frame = wait_frame(log, lambda f: f["output"] == "depth" and f["state"] == "high", 120, server,
+                                         after=n)
                 time.sleep(3)
                 depth_shot = dt.screenshot()
                 depth_canvas = np.asarray(depth_shot.crop(box), dtype=np.float32) / 255
@@ -328,7 +356,7 @@ def main() -> None:
             time.sleep(0.03)
         dt.call("Input.dispatchMouseEvent", type="mouseReleased", x=cx, y=cy, button="left", clickCount=1)
         drag = time.time() - t0
-        final = wait_frame(log, lambda f: f["state"] == "high", 120, after=n)
+        final = wait_frame(log, lambda f: f["state"] == "high", 120, server, after=n)
         moving = [f for f in read_frames(log)[n:] if f.get("state") == "low_move"]
         if not moving:
             failures.append("dragging the canvas rendered no preview frames")
@@ -353,7 +381,7 @@ def main() -> None:
             dt.js("document.activeElement.blur()")
             try:
                 small = wait_frame(log, lambda f: f["state"] == "high" and max(f["width"], f["height"]) < 512, 60,
-                                   after=n)  # fmt: skip
+                                   server, after=n)  # fmt: skip
                 lines.append(f"- typed 200 into Max res: resting frame {small['width']}x{small['height']}, model time "
                              f"{small['render_s']:.2f} s")  # fmt: skip
             except SystemExit:
