@@ -152,6 +152,12 @@ def measure(model, camera, repeats: int, viewer_state: Optional[str] = None) -> 
     mse = float(((preview - render(model, camera)["rgb"]) ** 2).mean())
     result["viewer_state"] = viewer_state
     result["psnr_vs_exact"] = float("inf") if mse == 0 else -10.0 * math.log10(mse)
+    volume, grid = getattr(model, "preview_volume", None), getattr(model, "occupancy_grid", None)
+    result["occupied_cells"] = int(grid.binaries.sum()) if grid is not None else None
+    result["bake"] = None if volume is None else {
+        "subdivisions": volume.subdivisions, "vertices": int(volume.values.shape[0]),
+        "cells": int((volume.slots >= 0).sum()), "seconds": volume.bake_seconds,
+    }  # fmt: skip
     return result
 
 
@@ -198,6 +204,13 @@ def report(result: Dict[str, object], facts: Dict[str, str], config: Path, camer
     if result.get("viewer_state"):
         frame += (f"\n\nRendered as the viewer's render thread in state `{result['viewer_state']}`; PSNR of its rgb "
                   f"against the exact frame: {fmt(result['psnr_vs_exact'], 2)} dB.")  # fmt: skip
+        bake, moving = result.get("bake"), result["viewer_state"] != "high"  # a resting frame uses no bake
+        if moving and bake is not None:
+            frame += (f" The field baked in the warm-up frame: {bake['cells']:,} occupied cells at s = "
+                      f"{bake['subdivisions']}, {bake['vertices']:,} vertices, {fmt(bake['seconds'], 2)} s.")
+        elif moving and result.get("occupied_cells") is not None:
+            frame += (f" No bake: {result['occupied_cells']:,} occupied cells, more than `viewer_bake_vertices` "
+                      "allows (or baking is off).")  # fmt: skip
     return (f"{head}\n## Frame time\n{frame}\n\n## Where the time goes (frame with timers: {fmt(wrapped, 3)} s)\n"
             f"{steps}\n\nOutputs: {', '.join(result['outputs'])}\n")  # fmt: skip
 

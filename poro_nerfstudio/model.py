@@ -318,6 +318,12 @@ class PoroNerfactoModel(Model):
         outputs = self.forward(ray_bundle=camera_ray_bundle.flatten().to(self.device))
         return {k: v.view(height, width, -1) for k, v in outputs.items() if isinstance(v, Tensor)}
 
+    @property
+    def preview_volume(self) -> Optional[PreviewVolume]:
+        """The bake the viewer's last moving frame used: None before one, when baking is off, or when the occupied
+        cells did not fit ``viewer_bake_vertices``."""
+        return getattr(self, "_volume", None)
+
     def _preview_volume(self) -> Optional[PreviewVolume]:
         """The bake moving frames look up (``viewer_bake_vertices``), taken or retaken here when due; None when off or
         too large for the budget."""

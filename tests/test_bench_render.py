@@ -68,3 +68,8 @@ def test_a_viewer_state_renders_as_the_viewers_thread_and_scores_the_preview():
     assert moving["marched_per_ray"] < 0.6 * exact["marched_per_ray"]
     text = bench_render.report(moving, {"commit": "abc"}, "cfg.yml", "a camera")
     assert "state `low_move`; PSNR of its rgb against the exact frame:" in text
+    bake = moving["bake"]  # the ball's cells fit the default budget: the warm-up frame baked them all
+    assert bake is not None and bake["cells"] == moving["occupied_cells"] == int(model.occupancy_grid.binaries.sum())
+    assert bake["vertices"] == bake["cells"] * (bake["subdivisions"] + 1) ** 3
+    assert f"The field baked in the warm-up frame: {bake['cells']:,} occupied cells" in text
+    assert "baked" not in bench_render.report(resting, {"commit": "abc"}, "cfg.yml", "a camera")
