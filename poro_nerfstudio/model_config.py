@@ -252,10 +252,11 @@ class PoroNerfactoModelConfig(ModelConfig):
     viewer_bake_vertices: int = 2**21
     """In the viewer's moving frames, look the field up in a bake of it instead of evaluating it at every sample
     (:mod:`poro_nerfstudio.preview_volume`: the field at the vertices of a sub-lattice of each occupied cell of the
-    occupancy grid, trilinear in between), with at most this many vertices (16 floats each: 64 MiB at the default).
-    The bake is taken at the first moving frame and retaken once the occupancy grid has changed (training) and ten
-    times the last bake's cost has passed. 0, or a grid too occupied to fit ``s = 1``: moving frames evaluate the
-    field. Measured on the bundled mic (docs/after_training.md, Viewer): ``s = 4``, baked in ~1.3 s."""
+    occupancy grid, trilinear in between), with at most this many vertices (16 float32 each: 128 MiB at the
+    default). The bake is taken at the first moving frame and retaken once the occupancy grid has changed (training)
+    and ten times the last bake's cost has passed. 0, or a grid too occupied to fit ``s = 2``: moving frames
+    evaluate the field. Measured on 2 cores (docs/after_training.md, Viewer): the bundled mic ``s = 4``, 620,250
+    vertices in 0.85-1.3 s; lego_200 1,723,500 in 2.2-2.5 s; horns' 211,357 cells do not fit."""
     viewer_threads: int = 1
     """torch intra-op threads on the viewer's render thread (checked at each frame and set there with
     ``torch.set_num_threads``, which changes that thread's OpenMP team and the default of threads started later; the
