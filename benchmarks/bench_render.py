@@ -154,7 +154,7 @@ def measure(model, camera, repeats: int, viewer_state: Optional[str] = None) -> 
     result["psnr_vs_exact"] = float("inf") if mse == 0 else -10.0 * math.log10(mse)
     volume, grid = getattr(model, "preview_volume", None), getattr(model, "occupancy_grid", None)
     result["occupied_cells"] = int(grid.binaries.sum()) if grid is not None else None
-    result["bake"] = None if volume is None else {
+    result["bake"] = None if volume is None or viewer_state == "high" else {  # a resting frame uses none
         "subdivisions": volume.subdivisions, "vertices": int(volume.values.shape[0]),
         "cells": int((volume.slots >= 0).sum()), "seconds": volume.bake_seconds,
     }  # fmt: skip
@@ -204,8 +204,8 @@ def report(result: Dict[str, object], facts: Dict[str, str], config: Path, camer
     if result.get("viewer_state"):
         frame += (f"\n\nRendered as the viewer's render thread in state `{result['viewer_state']}`; PSNR of its rgb "
                   f"against the exact frame: {fmt(result['psnr_vs_exact'], 2)} dB.")  # fmt: skip
-        bake, moving = result.get("bake"), result["viewer_state"] != "high"  # a resting frame uses no bake
-        if moving and bake is not None:
+        bake, moving = result.get("bake"), result["viewer_state"] != "high"
+        if bake is not None:
             frame += (f" The field baked in the warm-up frame: {bake['cells']:,} occupied cells at s = "
                       f"{bake['subdivisions']}, {bake['vertices']:,} vertices, {fmt(bake['seconds'], 2)} s.")
         elif moving and result.get("occupied_cells") is not None:

@@ -46,7 +46,7 @@ def active_levels(step: int, start_levels: int, num_levels: int, anneal_steps: i
 
 
 def level_window(active: float, num_levels: int, features_per_level: int) -> Optional[Float[Tensor, "features"]]:
-    """The coarse-to-fine window over the encoder's features (BARF's, linear; Lin et al. 2021):
+    r"""The coarse-to-fine window over the encoder's features (BARF's, linear; Lin et al. 2021):
 
     .. math::
 

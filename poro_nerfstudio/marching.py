@@ -43,8 +43,10 @@ def _is_positive_int(value) -> bool:
     return isinstance(value, int) and not isinstance(value, bool) and value >= 1
 
 
-def _validate_march_inputs(rays_o, rays_d, t_min, t_max, delta0, grid, jitter, cone_angle, max_samples_per_chunk,
+def validate_march_inputs(rays_o, rays_d, t_min, t_max, delta0, grid, jitter, cone_angle, max_samples_per_chunk,
                            shell_start=None, shell_cone_angle=0.0):
+    """Raise a ValueError naming the argument and the fix for any input :func:`march_rays` cannot take (shared with
+    :func:`poro_nerfstudio.projected_march.march_image`, which takes the same arguments)."""
     if rays_o.ndim != 2 or rays_o.shape[-1] != 3 or rays_d.shape != rays_o.shape:
         raise ValueError(
             f"rays_o and rays_d must both have shape [num_rays, 3], got {tuple(rays_o.shape)} and "
@@ -279,7 +281,7 @@ def march_rays(
     Returns:
         ``t_starts``, ``t_ends`` in the rays' dtype and ``ray_indices`` (long), each [total_samples].
     """
-    _validate_march_inputs(rays_o, rays_d, t_min, t_max, delta0, grid, jitter, cone_angle, max_samples_per_chunk,
+    validate_march_inputs(rays_o, rays_d, t_min, t_max, delta0, grid, jitter, cone_angle, max_samples_per_chunk,
                            shell_start, shell_cone_angle)
     if block_steps is not None and not _is_positive_int(block_steps):
         raise ValueError(f"block_steps must be a positive int or None (automatic), got {block_steps!r}.")
@@ -378,7 +380,7 @@ def reference_march_rays(rays_o, rays_d, t_min, t_max, delta0, grid=None, jitter
     :func:`poro_nerfstudio.occupancy.reference_occupied`'s per-point rule. ``max_samples_per_chunk`` is ignored
     (nothing is batched).
     """
-    _validate_march_inputs(rays_o, rays_d, t_min, t_max, delta0, grid, jitter, cone_angle, max_samples_per_chunk,
+    validate_march_inputs(rays_o, rays_d, t_min, t_max, delta0, grid, jitter, cone_angle, max_samples_per_chunk,
                            shell_start, shell_cone_angle)
     num_rays = rays_o.shape[0]
     offsets = _offsets(jitter, num_rays, t_min).tolist()

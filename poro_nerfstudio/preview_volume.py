@@ -54,7 +54,8 @@ BAKE_CHUNK = 2**16
 def subdivision_for(occupied_cells: int, max_vertices: int) -> int:
     """The largest ``s`` of :data:`SUBDIVISIONS` with ``occupied_cells (s + 1)^3 <= max_vertices``; 0 if none fits.
 
-    Example: the bundled mic's 4,892 occupied cells fit ``s = 4`` (611,500 vertices) within 2^20."""
+    Example: within the default 2^21, a run of the bundled mic with 4,962 occupied cells fits ``s = 4`` (620,250
+    vertices); horns' 211,357 fit none (``s = 2`` would take 5.7 M)."""
     for s in SUBDIVISIONS:
         if occupied_cells * (s + 1) ** 3 <= max_vertices:
             return s

@@ -42,7 +42,7 @@ import torch
 from jaxtyping import Float, Int
 from torch import Tensor
 
-from poro_nerfstudio.marching import _validate_march_inputs, march_lattice
+from poro_nerfstudio.marching import validate_march_inputs, march_lattice
 from poro_nerfstudio.occupancy import OccupancyGrid
 
 PIXEL_PAD = 0.01
@@ -120,8 +120,8 @@ def _footprints(grid: OccupancyGrid, cells: Int[Tensor, "n"], image: PinholeImag
     v = image.cy - image.fy * cam[..., 1] / safe
     bounds = []
     for coord, size_px in ((u, image.width), (v, image.height)):
-        first = torch.ceil(coord.amin(1) - 0.5) - PIXEL_PAD
-        last = torch.floor(coord.amax(1) - 0.5) + PIXEL_PAD
+        first = torch.ceil(coord.amin(1) - 0.5 - PIXEL_PAD)  # pixel centres at x + 0.5 in [amin - pad, amax + pad]
+        last = torch.floor(coord.amax(1) - 0.5 + PIXEL_PAD)
         first = torch.where(front, first, 0.0).clamp(min=0, max=size_px)
         last = torch.where(front, last, size_px - 1.0).clamp(min=-1, max=size_px - 1)
         bounds += [first.long(), last.long()]
@@ -160,7 +160,7 @@ def march_image(
     if num_rays != image.width * image.height:
         raise ValueError(f"march_image needs the image's {image.width}x{image.height} = "
                          f"{image.width * image.height} rays in pixel order, got {num_rays}.")
-    _validate_march_inputs(rays_o, rays_d, t_min, t_max, delta0, grid, False, cone_angle, 1, shell_start,
+    validate_march_inputs(rays_o, rays_d, t_min, t_max, delta0, grid, False, cone_angle, 1, shell_start,
                            shell_cone_angle)
     lattice, valid = march_lattice(t_min, t_max, delta0, False, cone_angle, shell_start, shell_cone_angle)
     dtype, device = t_min.dtype, t_min.device
@@ -194,11 +194,11 @@ def march_image(
         t_out = torch.minimum(t_out, torch.maximum(ta, tb))
     hit = torch.nonzero((t_out >= t_in) & valid.index_select(0, ray))[:, 0]
     pc, ray, t_in, t_out = pc.index_select(0, hit), ray.index_select(0, hit), t_in.index_select(0, hit), t_out.index_select(0, hit)
-    # Candidate steps of each pair: midpoints in [t_in, t_out) (count_below is exact up to rounding, which the
-    # widened box covers).
+    # Candidate steps of each pair: midpoints in [t_in, t_out), one step of slack on each side (count_below is
+    # within one step, as march_rays allows); the exact test below drops the extras.
     sub = lattice.subset(ray)
-    k_first = sub.count_below(t_in)
-    k_last = sub.count_below(t_out)
+    k_first = (sub.count_below(t_in) - 1).clamp(min=0)
+    k_last = sub.count_below(t_out) + 1
     steps = (k_last - k_first).clamp(min=0)
     pair, k_rank = _expand(steps)
     cell, ray = cells.index_select(0, pc.index_select(0, pair)), ray.index_select(0, pair)

@@ -203,7 +203,7 @@ def select_and_evaluate(
 def select_for_shading(
     field_fn: FieldFn, positions, ray_indices, num_rays, deltas, delta0, early_stop_eps=1e-4, min_weight=0.0,
 ) -> tuple[Bool[Tensor, "total_samples"], Float[Tensor, "kept"], Float[Tensor, "kept features"], Float[Tensor, "kept"]]:
-    """For a preview: every sample evaluated in one pass (``field_fn`` cheap, a lookup:
+    r"""For a preview: every sample evaluated in one pass (``field_fn`` cheap, a lookup:
     :class:`~poro_nerfstudio.preview_volume.PreviewVolume`), then the samples worth a colour-head evaluation, with
     weights that keep each ray's accumulation.
 
@@ -216,9 +216,9 @@ def select_for_shading(
     dropping a small weight does not drop its share of the pixel: the kept samples of its ray take it in proportion
     (so the dropped samples get their ray's weighted-mean kept colour), and every ray with a sample keeps its
     largest. The accumulation is exactly that of the transmittance cut alone; the colour is off by at most the
-    dropped weight times the colour difference along the ray. (Dropping the small weights outright, the model's
-    ``min_weight``, loses up to ~0.13 of a silhouette pixel's accumulation at ``w_min = 1e-2`` on a ball:
-    tests/test_viewer_frame.py.)
+    dropped weight times the colour difference along the ray. (Dropping the small weights outright, as the model's
+    ``min_weight`` does, loses their share of the accumulation: on a soft silhouette, where many samples each hold
+    little weight, up to ~0.13 of a pixel at ``w_min = 1e-2``, measured once on a ball.)
 
     Returns ``(keep, logits, features, weights)``: the mask over all samples, and the kept samples' outputs and
     weights ``w'`` in packed order.

@@ -72,4 +72,14 @@ def test_a_viewer_state_renders_as_the_viewers_thread_and_scores_the_preview():
     assert bake is not None and bake["cells"] == moving["occupied_cells"] == int(model.occupancy_grid.binaries.sum())
     assert bake["vertices"] == bake["cells"] * (bake["subdivisions"] + 1) ** 3
     assert f"The field baked in the warm-up frame: {bake['cells']:,} occupied cells" in text
-    assert "baked" not in bench_render.report(resting, {"commit": "abc"}, "cfg.yml", "a camera")
+    assert resting["bake"] is None and "baked" not in bench_render.report(resting, {"commit": "abc"}, "cfg.yml", "x")
+
+
+def test_a_moving_frame_without_a_bake_says_so_and_how_many_cells_are_occupied():
+    model = make_model(BallField(sharpness=60.0), viewer_bake_vertices=1000)  # fewer than the ball's cells need
+    fill_grid(model, updates=4)
+    model.eval()
+    moving = bench_render.measure(model, small_camera(24), repeats=1, viewer_state="low_move")
+    cells = int(model.occupancy_grid.binaries.sum())
+    assert moving["bake"] is None and moving["occupied_cells"] == cells and cells * 27 > 1000
+    assert f"No bake: {cells:,} occupied cells" in bench_render.report(moving, {"commit": "abc"}, "cfg.yml", "x")

@@ -55,3 +55,21 @@ def test_import_is_silent_and_light(module: str):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=root, env=env)
     assert out.returncode == 0, out.stderr
     assert out.stdout == "" and out.stderr == ""
+
+
+SOURCES = sorted(p for d in ("poro_nerfstudio", "benchmarks", "tools", "tests")
+                 for p in (pathlib.Path(__file__).resolve().parents[1] / d).rglob("*.py"))  # fmt: skip
+
+
+@pytest.mark.parametrize("path", SOURCES, ids=lambda p: str(p.relative_to(p.parents[1])))
+def test_source_has_no_escape_that_eats_a_backslash(path: pathlib.Path):
+    """A docstring with LaTeX must be raw: in a plain one ``\\text`` becomes a tab and ``\\frac`` a form feed
+    (silently), and ``\\o`` is an invalid escape (a warning now, an error in later Pythons)."""
+    import warnings
+
+    source = path.read_text()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        compile(source, str(path), "exec")
+    control = [c for c in "\t\f\v" if c in source]
+    assert not control, f"{path}: holds {control} (a backslash escape in a string that should be raw?)"

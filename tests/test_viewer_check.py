@@ -43,6 +43,12 @@ def test_a_relative_output_dir_is_viewed_from_where_it_was_trained(viewer_check,
     assert (root / "out/a/mic/poro-nerfacto/main/config.yml").samefile(config)
 
 
+def test_a_config_named_relative_to_here_is_found_too(viewer_check, tmp_path, monkeypatch):
+    write_config(tmp_path / "runs" / "outputs" / "mic" / "poro-nerfacto" / "main", "outputs")
+    monkeypatch.chdir(tmp_path / "runs" / "outputs")
+    assert viewer_check.run_root(Path("../outputs/mic/poro-nerfacto/main/config.yml")) == tmp_path / "runs"
+
+
 def test_an_absolute_or_moved_run_is_viewed_from_here(viewer_check, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     absolute = write_config(tmp_path / "x" / "mic" / "poro-nerfacto" / "main", str(tmp_path / "x"))
@@ -56,6 +62,13 @@ def test_waiting_stops_with_the_log_when_the_server_has_exited(viewer_check, tmp
     server = subprocess.Popen([sys.executable, "-c", "raise SystemExit(3)"])
     server.wait()
     with pytest.raises(SystemExit, match=r"exited \(3\)[\s\S]*No checkpoint directory found"):
-        viewer_check.wait_http("http://127.0.0.1:9/", 60, server, tmp_path)
+        viewer_check.wait_http("http://127.0.0.1:9/", 5, server, tmp_path)
     with pytest.raises(SystemExit, match=r"exited \(3\)"):
-        viewer_check.wait_frame(tmp_path / "frames.jsonl", lambda f: True, 60, server)
+        viewer_check.wait_frame(tmp_path / "frames.jsonl", lambda f: True, 5, server)
+
+
+def test_a_frame_logged_before_the_server_exited_is_still_found(viewer_check, tmp_path):
+    (tmp_path / "frames.jsonl").write_text('{"state": "high", "output": "rgb", "width": 512}\n')
+    server = subprocess.Popen([sys.executable, "-c", "pass"])  # a training run that quit once it finished
+    server.wait()
+    assert viewer_check.wait_frame(tmp_path / "frames.jsonl", lambda f: f["state"] == "high", 5, server)["width"] == 512

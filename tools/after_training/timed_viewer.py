@@ -79,7 +79,7 @@ def handle_new_client(self, client) -> None:
         client.camera.fov = fov
         client.camera.wxyz = (vtf.SO3.from_matrix(c2w[:3, :3]) @ vtf.SO3.from_x_radians(np.pi)).wxyz
         client.camera.position = c2w[:3, 3] * viewer.VISER_NERFSTUDIO_SCALE_RATIO
-    _log({"camera_image": str(dataset.image_filenames[0]), "fov": fov, "c2w": c2w.tolist()})
+    _log({"camera_image": str(Path(dataset.image_filenames[0]).absolute()), "fov": fov, "c2w": c2w.tolist()})
 
 
 render_state_machine.RenderStateMachine._render_img = render_img

@@ -78,7 +78,7 @@ def run_root(config_path: Path) -> Path:
 
     config = yaml.load(config_path.read_text(), Loader=yaml.Loader)
     base = Path(config.output_dir) / config.experiment_name / config.method_name / config.timestamp
-    run_dir = config_path.resolve().parent
+    run_dir = Path(os.path.abspath(config_path)).parent  # "..": normalised; symlinks: kept, as the user named them
     if base.is_absolute() or run_dir.parts[-len(base.parts):] != base.parts:
         return Path.cwd()
     return Path(*run_dir.parts[: -len(base.parts)])
@@ -98,13 +98,13 @@ def check_server(server: subprocess.Popen, work: Path) -> None:
 def wait_http(url: str, timeout: float, server: subprocess.Popen, work: Path) -> float:
     t0 = time.time()
     while time.time() - t0 < timeout:
-        check_server(server, work)
         try:
             with urllib.request.urlopen(url, timeout=2) as r:
                 if r.status == 200:
                     return time.time() - t0
         except OSError:
             pass
+        check_server(server, work)
         time.sleep(0.5)
     raise SystemExit(f"FAIL: {url} did not answer 200 within {timeout} s")
 
@@ -158,10 +158,10 @@ def read_frames(log: Path) -> list[dict]:
 def wait_frame(log: Path, predicate, timeout: float, server: subprocess.Popen, after: int = 0) -> dict:
     t0 = time.time()
     while time.time() - t0 < timeout:
-        check_server(server, log.parent)
         for frame in read_frames(log)[after:]:
             if "state" in frame and predicate(frame):
                 return frame
+        check_server(server, log.parent)  # after the scan: a frame logged just before the server exited counts
         time.sleep(0.25)
     raise SystemExit(f"FAIL: no matching viewer frame within {timeout} s (frames so far: {len(read_frames(log))})")
 
