@@ -256,7 +256,7 @@ class PoroNerfactoModelConfig(ModelConfig):
     default). The bake is taken at the first moving frame and retaken once the occupancy grid has changed (training)
     and ten times the last bake's cost has passed. 0, ``skip_empty_space`` off, or a grid too occupied to fit
     ``s = 2``: moving frames evaluate the field. Measured on 2 cores (docs/after_training.md, Viewer): the bundled
-    mic ``s = 4``, 620,250 vertices in 0.85 s; lego_200 1,723,500 in 2.17 s; horns' 211,357 cells do not fit."""
+    mic ``s = 4``, 620,250 vertices in ~1 s; lego_200 1,723,500 in ~2.1 s; horns' 211,357 cells do not fit."""
     viewer_threads: int = 1
     """torch intra-op threads on the viewer's render thread (checked at each frame and set there with
     ``torch.set_num_threads``, which changes that thread's OpenMP team and the default of threads started later; the
