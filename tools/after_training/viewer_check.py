@@ -53,6 +53,9 @@ from PIL import Image
 
 HERE = Path(__file__).resolve().parent
 REQUIRED_OUTPUTS = ("depth", "accumulation", "samples_per_ray")
+DRAG_EVENT_S = 0.03
+"""Pause between the drag's mouse events: ``--drag-seconds / DRAG_EVENT_S`` events on a fixed path (the drag takes
+a little longer than ``--drag-seconds``: each event's round trip adds to it)."""
 
 
 STEP_LINE = re.compile(r"^\s*(\d+) \(\s*[\d.]+%\)", re.M)
@@ -222,7 +225,8 @@ def main() -> None:
     parser.add_argument("--depth-screenshot", type=Path, help="also save the page with the depth output")
     parser.add_argument("--summary", type=Path, help="write the Markdown summary here too")
     parser.add_argument("--window", default="1200,800", help="browser window size, W,H")
-    parser.add_argument("--drag-seconds", type=float, default=15.0)
+    parser.add_argument("--drag-seconds", type=float, default=15.0,
+                        help="length of the drag, as a number of mouse events (DRAG_EVENT_S apart)")
     parser.add_argument("--chromium", default=shutil.which("chromium") or shutil.which("chromium-browser"))
     args = parser.parse_args()
     if not args.chromium:
@@ -348,12 +352,10 @@ def main() -> None:
         cx, cy = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
         dt.call("Input.dispatchMouseEvent", type="mousePressed", x=cx, y=cy, button="left", clickCount=1)
         t0 = time.time()
-        step = 0
-        while time.time() - t0 < args.drag_seconds:
-            step += 1
+        for step in range(1, round(args.drag_seconds / DRAG_EVENT_S) + 1):  # a fixed path: runs can be compared
             dt.call("Input.dispatchMouseEvent", type="mouseMoved", x=cx + 150 * np.sin(step / 20), y=cy, button="left",
                     buttons=1)  # fmt: skip
-            time.sleep(0.03)
+            time.sleep(DRAG_EVENT_S)
         dt.call("Input.dispatchMouseEvent", type="mouseReleased", x=cx, y=cy, button="left", clickCount=1)
         drag = time.time() - t0
         final = wait_frame(log, lambda f: f["state"] == "high", 120, server, after=n)
@@ -367,7 +369,9 @@ def main() -> None:
                 f"resolution {res} (most frames; range {min(f['height'] for f in moving)}-"
                 f"{max(f['height'] for f in moving)} px high); model time per frame median "
                 f"{statistics.median(f['render_s'] for f in moving) * 1000:.0f} ms, colour map + JPEG "
-                f"{statistics.median(f['send_s'] for f in moving) * 1000:.0f} ms"
+                f"{statistics.median(f['send_s'] for f in moving) * 1000:.0f} ms; "
+                f"{sum(f['width'] * f['height'] for f in moving) / sum(f['render_s'] for f in moving):,.0f} rays/s "
+                "over the drag (its pixels over its model time)"
             )
         lines.append(f"- resting frame after the drag: {final['width']}x{final['height']}, model time "
                      f"{final['render_s']:.2f} s (the drag turned the camera: another view than the eval camera's)")
