@@ -54,8 +54,8 @@ from PIL import Image
 HERE = Path(__file__).resolve().parent
 REQUIRED_OUTPUTS = ("depth", "accumulation", "samples_per_ray")
 DRAG_EVENT_S = 0.03
-"""Pause between the drag's mouse events: ``--drag-seconds / DRAG_EVENT_S`` events on a fixed path (the drag takes
-a little longer than ``--drag-seconds``: each event's round trip adds to it)."""
+"""Pause between the drag's mouse events: ``--drag-seconds / DRAG_EVENT_S`` events on a fixed path. Each event's
+DevTools round trip adds to the pause: the default 500 events took 35-41 s on 2 cores."""
 
 
 STEP_LINE = re.compile(r"^\s*(\d+) \(\s*[\d.]+%\)", re.M)
@@ -226,7 +226,7 @@ def main() -> None:
     parser.add_argument("--summary", type=Path, help="write the Markdown summary here too")
     parser.add_argument("--window", default="1200,800", help="browser window size, W,H")
     parser.add_argument("--drag-seconds", type=float, default=15.0,
-                        help="length of the drag, as a number of mouse events (DRAG_EVENT_S apart)")
+                        help="length of the drag, as a number of mouse events: this over DRAG_EVENT_S")
     parser.add_argument("--chromium", default=shutil.which("chromium") or shutil.which("chromium-browser"))
     args = parser.parse_args()
     if not args.chromium:
