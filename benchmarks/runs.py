@@ -181,7 +181,8 @@ def _check_fingerprint(state: Dict[str, Any], spec: RunSpec, run_dir: Path) -> N
                            "--runs-dir.")  # fmt: skip
 
 
-VIEWER_ONLY_SETTINGS = frozenset({"viewer_threads", "viewer_preview_step"})
+VIEWER_ONLY_SETTINGS = frozenset({"viewer_threads", "viewer_preview_step", "viewer_bake_vertices",
+                                  "viewer_preview_fps"})
 """Model settings read only on the viewer's render thread (``PoroNerfactoModel.get_outputs_for_camera`` with a
 :func:`poro_nerfstudio.viewer_frame.current_viewer_frame`): they change no training step and no frame the harness
 evaluates, so a run trained before one of them existed (or with another value) is still the same run."""

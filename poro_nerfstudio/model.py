@@ -47,7 +47,8 @@ from poro_nerfstudio.preview_volume import PreviewVolume, subdivision_for
 from poro_nerfstudio.projected_march import PinholeImage, march_image, pinhole_rays
 from poro_nerfstudio.sample_selection import select_and_evaluate, select_for_shading, select_samples, thin_samples
 from poro_nerfstudio.transmittance import weights_from_logits_packed
-from poro_nerfstudio.viewer_frame import check_interrupt, current_viewer_frame, interrupts_between_chunks
+from poro_nerfstudio.viewer_frame import (check_interrupt, current_viewer_frame, interrupts_between_chunks,
+                                          set_preview_frame_rate)
 
 DEFAULT_NEAR_PLANE = 0.05  # world units: the floor of the near plane, nerfacto's value
 
@@ -279,8 +280,9 @@ class PoroNerfactoModel(Model):
         fits the bake (``viewer_bake_vertices``, :mod:`poro_nerfstudio.preview_volume`), its samples look the bake up
         instead of evaluating the field, samples below :data:`PREVIEW_MIN_WEIGHT` skip the colour head, and a
         pinhole frame is marched from its occupied cells in one chunk (:mod:`poro_nerfstudio.projected_march`).
-        Every other caller, and the resting frame, gets the exact render. Viewer frames run on ``viewer_threads``
-        torch threads, without the viewer's per-line interrupt tracer: it is checked once per chunk instead
+        Every other caller, and the resting frame, gets the exact render. Each viewer frame sets the render thread's
+        preview frame rate (``viewer_preview_fps``). Viewer frames run on ``viewer_threads`` torch threads, without
+        the viewer's per-line interrupt tracer: it is checked once per chunk instead
         (:func:`~poro_nerfstudio.viewer_frame.interrupts_between_chunks`)."""
         frame = current_viewer_frame()
         if frame is None:
@@ -288,6 +290,8 @@ class PoroNerfactoModel(Model):
         threads = self.config.viewer_threads
         if threads and torch.get_num_threads() != threads:
             torch.set_num_threads(threads)  # this thread's OpenMP team only (the option's docstring says why)
+        if self.config.viewer_preview_fps:
+            set_preview_frame_rate(self.config.viewer_preview_fps)  # the size of the viewer's next moving frames
         with interrupts_between_chunks():  # the viewer's line tracer off; get_outputs checks once per chunk
             if not frame.moving:
                 return super().get_outputs_for_camera(camera, obb_box=obb_box)

@@ -65,6 +65,18 @@ def current_viewer_frame() -> Optional[ViewerFrame]:
     return ViewerFrame(moving=state in MOVING_STATES, shown=frozenset(shown))
 
 
+def set_preview_frame_rate(fps: float) -> None:
+    """Make the calling thread, if it is a viewer render thread, size its moving previews for ``fps`` frames/s.
+
+    nerfstudio's ``RenderStateMachine`` renders a moving frame ``sqrt(rays_per_s / target_fps / aspect)`` pixels high
+    (``_calculate_image_res``, with the rays/s it averaged over past frames) and sets ``target_fps = 30`` in its
+    ``__init__``, with no option for it. A no-op on any other thread, or on a render thread without that attribute
+    (another nerfstudio version: the preview then keeps nerfstudio's own size)."""
+    thread, cls = threading.current_thread(), _render_thread_class()
+    if cls is not None and isinstance(thread, cls) and hasattr(thread, "target_fps"):
+        thread.target_fps = fps
+
+
 def _render_threads_tracer() -> Optional[Callable]:
     """The calling thread's trace function if it is its own ``RenderStateMachine.check_interrupt`` (the viewer's
     interrupt tracer), else None: a debugger's or a coverage tool's tracer is never taken off."""

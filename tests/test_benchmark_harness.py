@@ -267,7 +267,8 @@ def test_a_changed_model_setting_refuses_the_run_unless_only_the_viewer_reads_it
     value) keeps the run; any other changed setting, or one missing then, refuses it naming the setting."""
     spec = RunSpec(scene=Path("scene"), method="poro-nerfacto-mse", points=(60.0,), eval_views=3)
     now = {"grid_resolution": "64", "viewer_threads": "1", "viewer_preview_step": "None"}
-    assert runs.VIEWER_ONLY_SETTINGS == {"viewer_threads", "viewer_preview_step"}
+    assert runs.VIEWER_ONLY_SETTINGS == {"viewer_threads", "viewer_preview_step", "viewer_bake_vertices",
+                                         "viewer_preview_fps"}  # fmt: skip
     for then in ({"grid_resolution": "64"}, {"grid_resolution": "64", "viewer_threads": "0"}, dict(now)):
         runs._check_model_settings({"model_settings": then}, now, spec, tmp_path)
     for then, name in (({"grid_resolution": "128", "viewer_threads": "1"}, "grid_resolution: 128 then, 64 now"),

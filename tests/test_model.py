@@ -281,10 +281,12 @@ def test_a_checkpoint_from_another_region_is_refused():
         (dict(mle_start_step=100), "but --pipeline.model.loss is 'mse'. Add --pipeline.model.loss mle"),
         (dict(viewer_preview_step=0.5), r"viewer-preview-step must be >= 1 \(1: the exact march\)"),
         (dict(viewer_threads=-1), r"viewer-threads must be an integer >= 0 \(0: torch's setting\)"),
+        (dict(viewer_preview_fps=-1.0), r"viewer-preview-fps must be a number >= 0 \(0: nerfstudio's 30\)"),
+        (dict(viewer_bake_vertices=-1), r"viewer-bake-vertices must be an int >= 0 \(0: no bake\)"),
     ],
     ids=["near>=far", "focus_margin", "min_weight", "mle_eps", "budget", "init_accumulation", "early_stop", "mle_temp",
          "mle_start_step", "mle_mse_mult", "schedule_without_mle", "viewer_preview_step",
-         "viewer_threads"],
+         "viewer_threads", "viewer_preview_fps", "viewer_bake_vertices"],
 )
 def test_bad_config_values_fail_when_the_config_is_built(kwargs, message):
     """Before any data is read or any step is taken: the config's own checks, each naming the flag."""

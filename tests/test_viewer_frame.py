@@ -306,3 +306,25 @@ def test_another_tracer_is_left_on():
             sys.settrace(None)
 
     assert in_render_thread(run, "high") == (False, foreign)
+
+
+@pytest.mark.parametrize("fps, expected", [(12.0, 12.0), (0.0, 30)])
+def test_the_preview_frame_rate_is_set_on_the_render_thread_and_sizes_nerfstudios_preview(fps, expected):
+    """nerfstudio's own sizing rule (``_calculate_image_res``, with its 100,000 rays/s when no writer has measured
+    any) reads the rate the model set: 90 px high at 12 frames/s, 60 at nerfstudio's 30."""
+    from nerfstudio.viewer.render_state_machine import RenderStateMachine
+
+    model = make_model(BallField(), viewer_preview_fps=fps)
+    fill_grid(model, updates=4)
+    model.eval()
+
+    def frame():
+        thread = threading.current_thread()
+        thread.target_fps, thread.viewer.control_panel.max_res = 30, 512  # as RenderStateMachine.__init__ sets them
+        with torch.no_grad():
+            model.get_outputs_for_camera(small_camera())
+        return thread.target_fps, RenderStateMachine._calculate_image_res(thread, 1.0)
+
+    target, (height, width) = in_render_thread(frame, "low_move")
+    assert target == expected and height == width == int(round((100_000 / expected) ** 0.5, -1))
+    assert not hasattr(threading.current_thread(), "target_fps")  # the main thread is left alone
