@@ -257,12 +257,13 @@ class PoroNerfactoModelConfig(ModelConfig):
     and ten times the last bake's cost has passed. 0, ``skip_empty_space`` off, or a grid too occupied to fit
     ``s = 2``: moving frames evaluate the field. Measured on 2 cores (docs/after_training.md, Viewer): the bundled
     mic ``s = 4``, 620,250 vertices in ~1 s; lego_200 1,723,500 in ~2.1 s; horns' 211,357 cells do not fit."""
-    viewer_preview_fps: float = 15.0
+    viewer_preview_fps: float = 20.0
     """The frame rate nerfstudio's viewer sizes its moving preview for: it renders ``sqrt(rays_per_s / fps / aspect)``
     pixels high (``RenderStateMachine._calculate_image_res``, the rays/s it measured), with 30 fixed in nerfstudio
     and no option of its own; the model sets it on the render thread at each frame
-    (:func:`~poro_nerfstudio.viewer_frame.set_preview_frame_rate`). 15 on a CPU: a preview ~1.4x wider than at 30,
-    at about half the frame rate (docs/after_training.md, Viewer). 0: nerfstudio's 30."""
+    (:func:`~poro_nerfstudio.viewer_frame.set_preview_frame_rate`). 20: on 2 cores, in the browser, the bundled
+    scene's preview is then ~200x140 at ~15 frames/s, against ~100x70-160x110 at ~21 at 30, and ~275x190 at ~11
+    at 15 (docs/after_training.md, Viewer). 0: nerfstudio's 30."""
     viewer_threads: int = 1
     """torch intra-op threads on the viewer's render thread (checked at each frame and set there with
     ``torch.set_num_threads``, which changes that thread's OpenMP team and the default of threads started later; the
