@@ -261,9 +261,9 @@ class PoroNerfactoModelConfig(ModelConfig):
     """The frame rate nerfstudio's viewer sizes its moving preview for: it renders ``sqrt(rays_per_s / fps / aspect)``
     pixels high (``RenderStateMachine._calculate_image_res``, the rays/s it measured), with 30 fixed in nerfstudio
     and no option of its own; the model sets it on the render thread at each frame
-    (:func:`~poro_nerfstudio.viewer_frame.set_preview_frame_rate`). 20: on 2 cores, in the browser, the bundled
-    scene's preview is then ~200x140 at ~15 frames/s, against ~100x70-160x110 at ~21 at 30, and ~275x190 at ~11
-    at 15 (docs/after_training.md, Viewer). 0: nerfstudio's 30."""
+    (:func:`~poro_nerfstudio.viewer_frame.set_preview_frame_rate`). At 20, on 2 cores with the browser beside it,
+    the bundled scene's drag preview was mostly 203x140 or 275x190 (two runs) at ~15 frames/s; at 30, 101x70 to
+    159x110 at ~21; at 15, 275x190 at ~11 (docs/after_training.md, Viewer). 0: nerfstudio's 30."""
     viewer_threads: int = 1
     """torch intra-op threads on the viewer's render thread (checked at each frame and set there with
     ``torch.set_num_threads``, which changes that thread's OpenMP team and the default of threads started later; the
