@@ -16,9 +16,6 @@ One training step, for a batch of rays:
 
 from __future__ import annotations
 
-import threading
-import time
-from dataclasses import dataclass
 from typing import Dict, List, Optional, Tuple
 
 import torch
@@ -27,7 +24,6 @@ from torch import Tensor
 from torch.nn import Parameter
 
 from nerfstudio.cameras.camera_optimizers import CameraOptimizerConfig
-from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.cameras.rays import RayBundle
 from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttributes, TrainingCallbackLocation
 from nerfstudio.models.base_model import Model
@@ -43,47 +39,15 @@ from poro_nerfstudio.marching import march_rays
 from poro_nerfstudio.model_config import PoroNerfactoModelConfig
 from poro_nerfstudio.occupancy import OccupancyGrid
 from poro_nerfstudio.packed_samples import PackedSamples
-from poro_nerfstudio.preview_volume import PreviewVolume, subdivision_for
-from poro_nerfstudio.projected_march import PinholeImage, march_image, pinhole_rays
+from poro_nerfstudio.projected_march import march_image
 from poro_nerfstudio.sample_selection import select_and_evaluate, select_for_shading, select_samples, thin_samples
 from poro_nerfstudio.transmittance import weights_from_logits_packed
-from poro_nerfstudio.viewer_frame import (check_interrupt, current_viewer_frame, interrupts_between_chunks,
-                                          set_preview_frame_rate)
+from poro_nerfstudio.viewer_frame import check_interrupt
+from poro_nerfstudio.viewer_preview import IMAGE_MARCH_PAIRS_PER_RAY, PREVIEW_MIN_WEIGHT, ViewerPreview
 
 DEFAULT_NEAR_PLANE = 0.05  # world units: the floor of the near plane, nerfacto's value
 
-REBAKE_AFTER = 10.0
-"""A stale preview bake is retaken once this many times its own cost has passed since it was taken (so rebaking
-takes at most ~1/10 of the viewer's time while training changes the grid)."""
-
-PREVIEW_MIN_WEIGHT = 1e-2
-"""A moving frame that looks up the bake runs the colour head only on samples of this weight or more (and each ray's
-largest), the others' weight going to their ray's kept samples (:func:`select_for_shading`): on the bundled mic's
-200x200 preview it halves the colour head's samples (docs/after_training.md)."""
-
-IMAGE_MARCH_PAIRS_PER_RAY = 16
-"""A moving frame marches from the occupied cells (:func:`march_image`) while their footprints hold at most this
-many (cell, pixel) pairs per ray, else ray by ray; ``march_rays`` tries ~75 candidate steps per ray on the mic."""
-
-
-@dataclass(frozen=True)
-class _Preview:
-    """How a viewer's moving frame is rendered (``PoroNerfactoModel.get_outputs_for_camera``)."""
-
-    step_scale: float
-    """The march's step and cone angles are this many times the exact render's."""
-    normals: bool
-    """Whether to compute the "normals" output (it is shown)."""
-    volume: Optional[PreviewVolume] = None
-    """The baked field the samples look up instead of evaluating the field, or None (the field)."""
-    image: Optional[PinholeImage] = None
-    """The frame's pixel grid when its rays are marched as one image (:func:`march_image`), or None (in chunks)."""
-
-
-_PREVIEW = threading.local()  # .settings: the _Preview of the frame this thread renders, or None (exact)
-
-
-class PoroNerfactoModel(Model):
+class PoroNerfactoModel(ViewerPreview, Model):
     """The poro-nerfacto model. See the module docstring for one step."""
 
     config: PoroNerfactoModelConfig
@@ -271,82 +235,6 @@ class PoroNerfactoModel(Model):
         if bg in ("last_sample", "random"):
             bg = "black"  # last_sample: replaced by the samples' colours in get_outputs; black for rays with none
         return compositing.get_background_color(bg, (num_rays, 3), device).expand(num_rays, 3)
-
-    @torch.no_grad()
-    def get_outputs_for_camera(self, camera: Cameras, obb_box=None) -> Dict[str, Tensor]:
-        """nerfstudio's whole-image render. A viewer's moving frame (:mod:`poro_nerfstudio.viewer_frame`: the small
-        preview it draws while the camera moves, replaced by the exact frame once it rests) is marched
-        ``viewer_preview_step`` times coarser and computes "normals" only if the viewer shows them; when the field
-        fits the bake (``viewer_bake_vertices``, :mod:`poro_nerfstudio.preview_volume`), its samples look the bake up
-        instead of evaluating the field, samples below :data:`PREVIEW_MIN_WEIGHT` skip the colour head, and a
-        pinhole frame is marched from its occupied cells in one chunk (:mod:`poro_nerfstudio.projected_march`).
-        Every other caller, and the resting frame, gets the exact render. Each viewer frame sets the render thread's
-        preview frame rate (``viewer_preview_fps``). Viewer frames run on ``viewer_threads`` torch threads, without
-        the viewer's per-line interrupt tracer: it is checked once per chunk instead
-        (:func:`~poro_nerfstudio.viewer_frame.interrupts_between_chunks`)."""
-        frame = current_viewer_frame()
-        if frame is None:
-            return super().get_outputs_for_camera(camera, obb_box=obb_box)
-        threads = self.config.viewer_threads
-        if threads and torch.get_num_threads() != threads:
-            torch.set_num_threads(threads)  # this thread's OpenMP team only (the option's docstring says why)
-        if self.config.viewer_preview_fps:
-            set_preview_frame_rate(self.config.viewer_preview_fps)  # the size of the viewer's next moving frames
-        with interrupts_between_chunks():  # the viewer's line tracer off; get_outputs checks once per chunk
-            if not frame.moving:
-                return super().get_outputs_for_camera(camera, obb_box=obb_box)
-            # With a bake the grid is sparse, and the frame is marched from its occupied cells (march_image).
-            volume = self._preview_volume()
-            image = PinholeImage.from_camera(camera) if volume is not None and obb_box is None else None
-            _PREVIEW.settings = _Preview(step_scale=self.viewer_preview_step, normals="normals" in frame.shown,
-                                         volume=volume, image=image)
-            try:
-                if image is not None:  # one chunk of the image's own rays (pinhole_rays: nerfstudio's, faster)
-                    origins, directions = pinhole_rays(image)
-                    bundle = RayBundle(origins=origins.view(image.height, image.width, 3),
-                                       directions=directions.view(image.height, image.width, 3),
-                                       pixel_area=torch.ones(image.height, image.width, 1, device=origins.device),
-                                       camera_indices=torch.zeros(image.height, image.width, 1, dtype=torch.long,
-                                                                  device=origins.device))
-                    return self.get_outputs_for_camera_ray_bundle(bundle)
-                return super().get_outputs_for_camera(camera, obb_box=obb_box)
-            finally:
-                _PREVIEW.settings = None
-
-    def get_outputs_for_camera_ray_bundle(self, camera_ray_bundle: RayBundle) -> Dict[str, Tensor]:
-        """nerfstudio's chunked whole-image render, except a moving frame marched as one image: one chunk."""
-        preview = self._preview()
-        if preview is None or preview.image is None:
-            return super().get_outputs_for_camera_ray_bundle(camera_ray_bundle)
-        height, width = camera_ray_bundle.origins.shape[:2]
-        outputs = self.forward(ray_bundle=camera_ray_bundle.flatten().to(self.device))
-        return {k: v.view(height, width, -1) for k, v in outputs.items() if isinstance(v, Tensor)}
-
-    @property
-    def preview_volume(self) -> Optional[PreviewVolume]:
-        """The bake the viewer's last moving frame used: None before one, when baking is off, or when the occupied
-        cells did not fit ``viewer_bake_vertices``."""
-        return getattr(self, "_volume", None)
-
-    def _preview_volume(self) -> Optional[PreviewVolume]:
-        """The bake moving frames look up (``viewer_bake_vertices``), taken or retaken here when due; None when off or
-        too large for the budget."""
-        budget = self.config.viewer_bake_vertices
-        if budget <= 0 or not self.config.skip_empty_space:  # without the grid, samples fall in cells never baked
-            return None
-        volume, now = getattr(self, "_volume", None), time.monotonic()
-        if volume is not None and (volume.is_current() or now - self._volume_taken < REBAKE_AFTER * volume.bake_seconds):
-            return volume
-        grid = self.occupancy_grid
-        subdivisions = subdivision_for(int(grid.binaries.sum()), budget)
-        volume = PreviewVolume.bake(self.field.logits_and_features, grid, subdivisions) if subdivisions else None
-        self._volume, self._volume_taken = volume, now
-        return volume
-
-    @staticmethod
-    def _preview() -> Optional[_Preview]:
-        """The preview settings of the frame this thread is rendering, or None for an exact render."""
-        return getattr(_PREVIEW, "settings", None)
 
     def get_outputs(self, ray_bundle: RayBundle) -> Dict[str, Tensor | dict]:
         """Render a batch of rays: the steps of the module docstring, one method each."""

@@ -20,7 +20,7 @@ import torch
 from torch import Tensor
 
 from benchmarks.bench_render import on_viewer_thread as in_render_thread
-from poro_nerfstudio import model as model_module
+from poro_nerfstudio import viewer_preview
 from poro_nerfstudio.geometry import ray_aabb_intersect
 from poro_nerfstudio.projected_march import PinholeImage
 from poro_nerfstudio.viewer_frame import ViewerFrame, current_viewer_frame
@@ -145,10 +145,10 @@ def test_the_bake_is_reused_until_the_grid_changes_and_its_cost_has_passed(monke
     frame()
     assert model._volume is first  # grid unchanged
     fill_grid(model, updates=1)  # the grid's update replaces its binaries
-    monkeypatch.setattr(model_module, "REBAKE_AFTER", 1e9)
+    monkeypatch.setattr(viewer_preview, "REBAKE_AFTER", 1e9)
     frame()
     assert model._volume is first  # stale, but its cost has not passed yet
-    monkeypatch.setattr(model_module, "REBAKE_AFTER", 0.0)
+    monkeypatch.setattr(viewer_preview, "REBAKE_AFTER", 0.0)
     frame()
     assert model._volume is not first and model._volume.is_current()
     assert set(model.state_dict()) == keys  # the bake is never saved

@@ -30,7 +30,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-import poro_nerfstudio.model as model_module  # noqa: E402
+import poro_nerfstudio.viewer_preview as viewer_preview  # noqa: E402
 from benchmarks.bench_render import frame_camera, load, on_viewer_thread  # noqa: E402
 
 
@@ -38,9 +38,9 @@ def frame_times(model, camera, state: str, mode: str, repeats: int):
     """Median-ready frame times and the last rgb of ``repeats`` frames (after one) on a render thread in ``state``."""
     from nerfstudio.viewer_legacy.server import viewer_utils
 
-    bypass = model_module.interrupts_between_chunks
+    bypass = viewer_preview.interrupts_between_chunks
     if mode == "line":
-        model_module.interrupts_between_chunks = contextlib.nullcontext
+        viewer_preview.interrupts_between_chunks = contextlib.nullcontext
 
     def job():
         thread = threading.current_thread()
@@ -58,7 +58,7 @@ def frame_times(model, camera, state: str, mode: str, repeats: int):
     try:
         return on_viewer_thread(job, state)
     finally:
-        model_module.interrupts_between_chunks = bypass
+        viewer_preview.interrupts_between_chunks = bypass
 
 
 def main() -> None:
