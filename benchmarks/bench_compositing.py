@@ -2,7 +2,7 @@
 
 Forward plus backward (from the weights, with a random cotangent) of:
 
-1. ours: :func:`poro_nerfstudio.transmittance.weights_from_logits` / ``_packed`` from logits (``delta = delta0``: the
+1. ours: :func:`poro_nerfstudio.rendering.transmittance.weights_from_logits` / ``_packed`` from logits (``delta = delta0``: the
    ``sigmoid`` path), and with explicit ``deltas`` (the step-aware ``expm1`` path);
 2. the literal proposal eq. 4: ``w = rho * cumprod(1 - rho)`` from ``rho``;
 3. nerfstudio ``RaySamples.get_weights(sigma)`` (exp / cumsum form), the baseline of every ratio;
@@ -39,7 +39,9 @@ from nerfstudio.cameras.rays import Frustums, RaySamples
 
 from benchmarks import compositing_report, provenance
 from benchmarks.files import write_text
-from poro_nerfstudio import compositing, scan, transmittance
+from poro_nerfstudio.rendering import compositing
+from poro_nerfstudio.rendering import scan
+from poro_nerfstudio.rendering import transmittance
 
 NUM_RAYS = 4096
 """Rays per batch: nerfacto's default train_num_rays_per_batch."""

@@ -56,7 +56,7 @@ SWEEP = [Config(levels, log2, res) for levels in (12, 16) for log2 in (15, 17) f
 
 def build(impl: str, cfg: Config) -> Tuple[torch.nn.Module, torch.nn.Parameter]:
     if impl == "ours":
-        from poro_nerfstudio.encoding import HashGridEncoding
+        from poro_nerfstudio.fields.hash_encoding import HashGridEncoding
 
         enc = HashGridEncoding(cfg.num_levels, cfg.features_per_level, cfg.log2_hashmap_size, cfg.min_res, cfg.max_res)
         return enc, enc.table

@@ -4,12 +4,12 @@ One training iteration on ``n`` random points in the Blender box with random uni
 ``n = 1e4, 1e5, 1e6``: ``zero_grad -> forward -> backward -> Adam.step`` (lr 1e-2, eps 1e-15, nerfacto's field
 optimiser), the backward pass with fixed random cotangents on every output.
 
-- **field**: ours is :class:`poro_nerfstudio.field.PoroField` (both heads: ``logits_and_features`` then
+- **field**: ours is :class:`poro_nerfstudio.fields.hash_field.PoroField` (both heads: ``logits_and_features`` then
   ``colour_logits`` on every point, i.e. no sample skipped); nerfstudio's is ``NerfactoField`` with
   ``implementation="torch"`` (its torch ``HashEncoding``, torch MLPs, SH of ``(d + 1) / 2``) and the same sizes:
   one hidden layer of 64 in the density MLP, 15 geometry features, two hidden layers of 64 in the colour MLP, 4 SH
   bands, no appearance embedding (poro-nerfacto's default on bounded scenes), no transient or semantic heads.
-- **encoder**: ours is :class:`poro_nerfstudio.encoding.HashGridEncoding`, nerfstudio's its torch ``HashEncoding``,
+- **encoder**: ours is :class:`poro_nerfstudio.fields.hash_encoding.HashGridEncoding`, nerfstudio's its torch ``HashEncoding``,
   on points in ``[0, 1]^3``.
 
 Both at poro-nerfacto's defaults (16 levels, 2^17 rows per level, resolutions 16 to 1024, 2 features per level);
@@ -45,7 +45,7 @@ SIZES = (10_000, 100_000, 1_000_000)
 
 
 def poro_defaults() -> Dict[str, int]:
-    from poro_nerfstudio.model_config import PoroNerfactoModelConfig
+    from poro_nerfstudio.models.poro_nerfacto_config import PoroNerfactoModelConfig
 
     c = PoroNerfactoModelConfig()
     return dict(num_levels=c.num_levels, log2_hashmap_size=c.log2_hashmap_size, min_res=c.min_res, max_res=c.max_res,
@@ -61,7 +61,7 @@ def field_step(impl: str, cfg: Dict[str, int], n: int) -> Callable[[], None]:
     directions = torch.nn.functional.normalize(torch.randn(n, 3, generator=g), dim=-1)
     g_logit, g_colour = torch.randn(n, generator=g), torch.randn(n, 3, generator=g)
     if impl == "ours":
-        from poro_nerfstudio.field import PoroField
+        from poro_nerfstudio.fields.hash_field import PoroField
 
         field = PoroField(aabb=aabb, **cfg)
 

@@ -1,4 +1,4 @@
-"""Benchmark: training steps with and without :func:`poro_nerfstudio.host_memory.retain_freed_memory`.
+"""Benchmark: training steps with and without :func:`poro_nerfstudio.engine.host_memory.retain_freed_memory`.
 
 The setting is process-wide and cannot be undone, so every measurement is a fresh child process (this script with
 ``--child``) that builds the method on lego_200 through :func:`benchmarks.methods.build_config` and times its first
@@ -47,7 +47,7 @@ def child(method: str, retain: bool, steps: int, runs_dir: Path) -> Dict[str, An
     """Build ``method`` on lego_200 and time ``steps`` iterations in this process (see the module doc)."""
     quiet_warnings()
     if retain and method in NERFACTO_METHODS:
-        from poro_nerfstudio.host_memory import retain_freed_memory
+        from poro_nerfstudio.engine.host_memory import retain_freed_memory
 
         retain_freed_memory()
     scene = protocol_scene(DEFAULT_DATA_ROOT / "lego_200", runs_dir / "scenes")

@@ -1,4 +1,4 @@
-"""Benchmark: poro_nerfstudio.marching.march_rays on CPU, coarse-block pass vs flat candidates vs a torch DDA.
+"""Benchmark: poro_nerfstudio.sampling.marching.march_rays on CPU, coarse-block pass vs flat candidates vs a torch DDA.
 
 Run (from the repo root, under the lock):  flock /tmp/poro_bench.lock python -m benchmarks.bench_occupancy 4 8 16
 (the coarse-block factors F to compare; default 8). It prints its Markdown tables; it writes no file.
@@ -13,11 +13,11 @@ import time
 
 import torch
 
-import poro_nerfstudio.coarse_table as coarse_table
-import poro_nerfstudio.marching as marching
-import poro_nerfstudio.occupancy as occ
-from poro_nerfstudio.geometry import ray_aabb_intersect
-from poro_nerfstudio.marching import auto_block_steps, march_rays
+import poro_nerfstudio.sampling.coarse_table as coarse_table
+import poro_nerfstudio.sampling.marching as marching
+import poro_nerfstudio.sampling.occupancy_grid as occ
+from poro_nerfstudio.sampling.geometry import ray_aabb_intersect
+from poro_nerfstudio.sampling.marching import auto_block_steps, march_rays
 
 from benchmarks import provenance
 from benchmarks.reports import markdown_header

@@ -15,7 +15,7 @@ Run (from the repo root, under the lock)::
 Writes ``benchmarks/results/render_frame_<name>.md`` (``--out-dir``), headed by the command that made it.
 
 ``--viewer-state low_move`` renders each frame on a thread of nerfstudio's ``RenderStateMachine`` class in that state,
-as the viewer's render thread is while the camera moves (:mod:`poro_nerfstudio.viewer_frame`: the model's coarser
+as the viewer's render thread is while the camera moves (:mod:`poro_nerfstudio.viewer.render_thread`: the model's coarser
 preview), and adds the preview's PSNR against the exact frame. nerfstudio's line tracer (``SetTrace``, its render
 interrupt) is not installed: its cost is the browser test's to measure.
 """
@@ -80,7 +80,7 @@ T = TypeVar("T")
 def on_viewer_thread(fn: Callable[[], T], state: str, output: str = "rgb", split: Optional[str] = None,
                      panel: bool = True) -> T:  # fmt: skip
     """``fn()`` called on a thread of nerfstudio's ``RenderStateMachine`` class in ``state`` (built without a viewer:
-    the attributes :mod:`poro_nerfstudio.viewer_frame` reads are set by hand), showing ``output`` (and ``split`` in
+    the attributes :mod:`poro_nerfstudio.viewer.render_thread` reads are set by hand), showing ``output`` (and ``split`` in
     the split view); ``panel=False`` leaves those attributes out. ``fn``'s exception is re-raised here."""
     from nerfstudio.viewer.render_state_machine import RenderStateMachine
 
@@ -108,7 +108,7 @@ def on_viewer_thread(fn: Callable[[], T], state: str, output: str = "rgb", split
 @contextmanager
 def timed_steps(model, totals: Dict[str, float]):
     """Wrap the model's steps (:data:`STEPS`) so that each call adds its wall time to ``totals``."""
-    from poro_nerfstudio import diagnostics
+    from poro_nerfstudio.models import diagnostics
 
     def wrap(owner, attr: str, key: str):
         original = getattr(owner, attr)

@@ -109,7 +109,7 @@ def specs_from_args(args: argparse.Namespace, methods: Sequence[str], default_sc
     ``--quick`` overrides scenes, points and views: the bundled scene, :data:`QUICK_POINTS_S`, :data:`QUICK_EVAL_VIEWS`.
     """
     if args.quick:
-        from poro_nerfstudio.data import BUNDLED_SCENE
+        from poro_nerfstudio.data.dataparsers import BUNDLED_SCENE
 
         return [
             RunSpec(scene=BUNDLED_SCENE, method=m, points=QUICK_POINTS_S, unit="s", eval_views=QUICK_EVAL_VIEWS[m],

@@ -6,14 +6,14 @@ views (r_0, r_8, ..., r_192):
 ==================  =====================================================================================  ======
 metric              definition                                                                             better
 ==================  =====================================================================================  ======
-mesh IoU            IoU of the ``rho = level`` mesh's silhouette (:mod:`poro_nerfstudio.mesh_silhouette`)  higher
+mesh IoU            IoU of the ``rho = level`` mesh's silhouette (:mod:`poro_nerfstudio.export.mesh_silhouette`)  higher
                     and the ground truth's ``alpha > 0.5``
 render IoU          IoU of the render's ``accumulation > 0.5`` and ``alpha > 0.5``                         higher
 silhouette error    ``mean |accumulation - alpha|`` (:mod:`benchmarks.evaluation`)                          lower
 floater mass        ``mean(accumulation where alpha == 0)`` (:mod:`benchmarks.evaluation`)                  lower
 ==================  =====================================================================================  ======
 
-The mesh is :func:`poro_nerfstudio.level_set.level_set_mesh` at ``--resolution``, one per ``--levels`` (0.5, the
+The mesh is :func:`poro_nerfstudio.export.level_set.level_set_mesh` at ``--resolution``, one per ``--levels`` (0.5, the
 level the model defines, and lower ones: the renderer makes a pixel opaque over several samples of lower rho, so the
 0.5 surface lies inside the object); its silhouette is rasterised at pixel centres (every projected triangle's
 bounding box, vectorised in torch: 0.06 s per 200x200 view for a 319k-face mesh on this CPU), so meshing and the
@@ -53,9 +53,9 @@ from benchmarks.evaluation import load_ground_truth, view_metrics
 from benchmarks.files import write_json, write_text
 from benchmarks.reports import fmt, markdown_header, markdown_table
 from benchmarks.scenes import PROTOCOL_EVERY, PROTOCOL_VIEWS, protocol_scene, resolve_scene
-from poro_nerfstudio.level_set import check_level
+from poro_nerfstudio.export.level_set import check_level
 
-BUNDLED = provenance.REPO / "poro_nerfstudio" / "scene_data" / "mic_100"  # its test split is the 25 protocol views
+BUNDLED = provenance.REPO / "poro_nerfstudio" / "data" / "scene_data" / "mic_100"  # its test split is the 25 protocol views
 SILHOUETTE_ALPHA = 0.5  # ground truth and render: a pixel is in the silhouette above this alpha / accumulation
 
 
@@ -98,8 +98,8 @@ def score(config: Optional[Path], resolution: int, levels: Sequence[float], run_
     from nerfstudio.utils.eval_utils import eval_setup
 
     from benchmarks.runs import load_trained
-    from poro_nerfstudio.level_set import level_set_mesh
-    from poro_nerfstudio.mesh_silhouette import camera_silhouette, silhouette_iou
+    from poro_nerfstudio.export.level_set import level_set_mesh
+    from poro_nerfstudio.export.mesh_silhouette import camera_silhouette, silhouette_iou
 
     if run_dir is not None:
         pipeline, step = load_trained(run_dir)

@@ -118,7 +118,7 @@ def _poro_config(method: str, scene: Path):
 
     from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
 
-    from poro_nerfstudio.data import PoroBlenderDataParserConfig
+    from poro_nerfstudio.data.dataparsers import PoroBlenderDataParserConfig
 
     name, loss = method.rsplit("-", 1)  # "poro-nerfacto" or "poro-plenoxels", and the loss
     if name == "poro-plenoxels" and is_real_capture(scene):

@@ -22,7 +22,7 @@ run it under the CPU lock (it trains and renders). Every step is the nerfstudio 
 5. ``ns-train poro-nerfacto --max-num-iterations STEPS`` on the capture and on ``horns`` itself (its given poses),
    one after the other; ``ns-eval`` on each: test PSNR and SSIM on the same 8 photos.
 6. On the capture's run, as the README's "After training" section lists them: ``ns-render interpolate`` and
-   ``spiral``, ``python -m poro_nerfstudio.camera_path --kind spiral`` then ``ns-render camera-path``;
+   ``spiral``, ``python -m poro_nerfstudio.export.camera_path --kind spiral`` then ``ns-render camera-path``;
    ``ns-export pointcloud``, then ``tsdf`` and ``poisson`` in the point cloud's 2-98 % box (nerfstudio's default
    box, [-1, 1]^3, holds the cameras of a forward-facing capture, not the scene; ``tsdf`` takes it as
    ``--bounding-box-min/max``, ``poisson`` as ``--obb-*``, the only box it reads). Checked: each video's frame count
@@ -267,7 +267,7 @@ def run_recipe(work: Path, given: Path, photos: Sequence[Path], steps: int, down
     }  # fmt: skip
     for name, cmd in videos.items():
         after.append((f"ns-render {cmd[1]}", name, run(cmd, work, logs / f"{name}.log")))
-    wall = run([sys.executable, "-m", "poro_nerfstudio.camera_path", "--load-config", config, "--output-path",
+    wall = run([sys.executable, "-m", "poro_nerfstudio.export.camera_path", "--load-config", config, "--output-path",
                 "spiral_path.json", "--kind", "spiral", "--seconds", 3, "--frame-rate", 8], work,
                logs / "camera_path.log")  # fmt: skip
     wall += run([ns("ns-render"), "camera-path", "--load-config", config, "--camera-path-filename", "spiral_path.json",

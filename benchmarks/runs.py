@@ -12,7 +12,7 @@ At each *point* (cumulative training seconds, or iterations with ``unit="steps"`
 evaluated on the protocol's test views (:mod:`benchmarks.scenes`, :mod:`benchmarks.evaluation`); the row also holds
 the training rays per second since the previous point.
 
-Host memory: poro-nerfacto's model applies :func:`poro_nerfstudio.host_memory.retain_freed_memory` (glibc keeps freed
+Host memory: poro-nerfacto's model applies :func:`poro_nerfstudio.engine.host_memory.retain_freed_memory` (glibc keeps freed
 memory for reuse: 1.37x over the first 160 training steps on lego_200, ``results/host_memory.md``). The setting is
 process-wide and cannot be undone, so in one harness process a nerfacto run after a poro-nerfacto run would have it
 and one before would not. :func:`run` applies it at the start of every run, for every method, so that all of them
@@ -184,7 +184,7 @@ def _check_fingerprint(state: Dict[str, Any], spec: RunSpec, run_dir: Path) -> N
 VIEWER_ONLY_SETTINGS = frozenset({"viewer_threads", "viewer_preview_step", "viewer_bake_vertices",
                                   "viewer_preview_fps"})
 """Model settings read only on the viewer's render thread (``PoroNerfactoModel.get_outputs_for_camera`` with a
-:func:`poro_nerfstudio.viewer_frame.current_viewer_frame`): they change no training step and no frame the harness
+:func:`poro_nerfstudio.viewer.render_thread.current_viewer_frame`): they change no training step and no frame the harness
 evaluates, so a run trained before one of them existed (or with another value) is still the same run."""
 
 
@@ -203,7 +203,7 @@ def _check_model_settings(state: Dict[str, Any], settings: Dict[str, str], spec:
 # -- checkpoints and one iteration ------------------------------------------------------------------------------------
 def _save_checkpoint(trainer: Any, run_dir: Path, steps_done: int) -> str:
     """nerfstudio's checkpoint layout, numpy-free (``weights_only``-loadable), written atomically."""
-    from poro_nerfstudio.checkpoints import to_torch_native
+    from poro_nerfstudio.engine.checkpoints import to_torch_native
 
     pipeline = trainer.pipeline.module if hasattr(trainer.pipeline, "module") else trainer.pipeline
     state = {
@@ -294,7 +294,7 @@ def run(spec: RunSpec, runs_dir: Path, on_row: Optional[Callable[[Dict[str, Any]
     Returns the run's state: ``rows`` (one dict per evaluated point, :data:`CSV_FIELDS`), ``status`` ("skipped",
     "trained" or "resumed"), ``steps_done``, ``train_time_s`` and ``skipped_points`` (points already passed).
     """
-    from poro_nerfstudio.host_memory import retain_freed_memory
+    from poro_nerfstudio.engine.host_memory import retain_freed_memory
 
     retain_freed_memory()  # every method, before anything is built: see the module doc ("Host memory")
     run_dir = Path(runs_dir) / spec.run_id

@@ -2,7 +2,7 @@
 
 Defaults suit a CPU: a single-process datamanager, no mixed precision, TensorBoard logging instead of the web viewer,
 and the bundled 100x100 mic scene when no ``--data`` is given. ``--machine.device-type`` stays ``cuda`` so that a GPU
-is used where there is one; :class:`poro_nerfstudio.trainer.PoroTrainer` falls back to the CPU where there is none.
+is used where there is one; :class:`poro_nerfstudio.engine.trainer.PoroTrainer` falls back to the CPU where there is none.
 """
 
 from __future__ import annotations
@@ -13,10 +13,10 @@ from nerfstudio.engine.schedulers import ExponentialDecaySchedulerConfig
 from nerfstudio.pipelines.base_pipeline import VanillaPipelineConfig
 from nerfstudio.plugins.types import MethodSpecification
 
-from poro_nerfstudio.data import PoroAutoDataParserConfig
-from poro_nerfstudio.datamanager import PoroDataManagerConfig
-from poro_nerfstudio.model_config import PoroNerfactoModelConfig
-from poro_nerfstudio.trainer import PoroTrainerConfig
+from poro_nerfstudio.data.dataparsers import PoroAutoDataParserConfig
+from poro_nerfstudio.data.datamanager import PoroDataManagerConfig
+from poro_nerfstudio.models.poro_nerfacto_config import PoroNerfactoModelConfig
+from poro_nerfstudio.engine.trainer import PoroTrainerConfig
 
 MAX_ITERATIONS = 6000
 """Cap on the automatic training length (``PoroTrainerConfig.train_epochs``: 2 passes over the training pixels,

@@ -1,8 +1,8 @@
 """The ``poro-plenoxels`` method: registered with nerfstudio through the ``nerfstudio.method_configs`` entry point.
 
 poro-nerfacto's trainer config (:mod:`poro_nerfstudio.method_configs.poro_nerfacto`: CPU defaults, datamanager,
-checkpoints, run length) with the voxel model of :class:`poro_nerfstudio.plenoxels_model.PoroPlenoxelsModel` and
-one :class:`poro_nerfstudio.row_adam.RowSparseAdam` with exponential decay per grid.
+checkpoints, run length) with the voxel model of :class:`poro_nerfstudio.models.poro_plenoxels.PoroPlenoxelsModel` and
+one :class:`poro_nerfstudio.engine.row_adam.RowSparseAdam` with exponential decay per grid.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from nerfstudio.engine.schedulers import ExponentialDecaySchedulerConfig
 from nerfstudio.plugins.types import MethodSpecification
 
 from poro_nerfstudio.method_configs.poro_nerfacto import poro_nerfacto
-from poro_nerfstudio.plenoxels_config import PoroPlenoxelsModelConfig, RowSparseAdamOptimizerConfig
+from poro_nerfstudio.models.poro_plenoxels_config import PoroPlenoxelsModelConfig, RowSparseAdamOptimizerConfig
 
 
 def _grid_optimizer() -> dict:

@@ -172,7 +172,7 @@ def test_bad_config_values_are_clear_errors(tmp_path: Path, flag: str, value: st
 
 
 def test_unknown_background_is_a_clear_error():
-    from poro_nerfstudio.model_config import PoroNerfactoModelConfig
+    from poro_nerfstudio.models.poro_nerfacto_config import PoroNerfactoModelConfig
 
     with pytest.raises(ValueError, match="background-color must be one of"):
         PoroNerfactoModelConfig(background_color="purple")  # type: ignore[arg-type]

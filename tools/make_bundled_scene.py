@@ -7,7 +7,7 @@ from the 800 px originals, so edges do not pick up a dark or light fringe. Poses
 
 Usage::
 
-    python tools/make_bundled_scene.py SOURCE_DIR poro_nerfstudio/scene_data/mic_100
+    python tools/make_bundled_scene.py SOURCE_DIR poro_nerfstudio/data/scene_data/mic_100
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Trial (fourteenth session, dropped): the level-set mesh as the viewer's moving preview, ray-cast with Embree.
 
 For each run: the exact 200 px frame of test camera 0, then the coloured ``rho = level`` mesh of
-``poro_nerfstudio.level_set`` (256^3 grid) ray-cast through the same pixels with open3d's ``RaycastingScene``
+``poro_nerfstudio.export.level_set`` (256^3 grid) ray-cast through the same pixels with open3d's ``RaycastingScene``
 (Embree, CPU; vertex colours interpolated barycentrically, white where no face is hit), and the mesh frame's PSNR
 against the exact frame. Images go to ``--out-dir``. Results: ``docs/after_training.md``, Viewer.
 
@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from benchmarks.bench_render import frame_camera, load, render  # noqa: E402
 from benchmarks.runs import load_trained  # noqa: E402
-from poro_nerfstudio.level_set import level_set_mesh  # noqa: E402
+from poro_nerfstudio.export.level_set import level_set_mesh  # noqa: E402
 
 
 def psnr(a: np.ndarray, b: np.ndarray) -> float:

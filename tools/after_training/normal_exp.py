@@ -26,7 +26,7 @@ def capture(lg, positions, weights, ray_indices, num_rays):
         captured.setdefault(name, []).append(orig(fn, positions, weights, ray_indices, num_rays))
     return captured["analytic"][-1]
 N.rendered_normals = capture
-import poro_nerfstudio.model as M
+import poro_nerfstudio.models.poro_nerfacto as M
 import os  # noqa: E402
 WORK = Path(os.environ.get("AFTER_TRAINING_WORK", "."))  # the folder the README run and exports were made in
 M.normals.rendered_normals = capture

@@ -3,7 +3,7 @@ the rendered depth map; 5 test views of the README run."""
 import torch
 from pathlib import Path
 from nerfstudio.utils.eval_utils import eval_setup
-from poro_nerfstudio.normals import central_difference_gradients, surface_normals
+from poro_nerfstudio.rendering.normals import central_difference_gradients, surface_normals
 import os  # noqa: E402
 WORK = Path(os.environ.get("AFTER_TRAINING_WORK", "."))  # the folder the README run and exports were made in
 _, pipeline, _, _ = eval_setup((WORK / "outputs/mic/poro-nerfacto/main/config.yml"), test_mode="test")

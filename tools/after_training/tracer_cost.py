@@ -2,7 +2,7 @@
 
 nerfstudio's ``RenderStateMachine._render_img`` calls the model inside ``SetTrace(self.check_interrupt)``: a Python
 trace function called on every line the frame executes. The model takes it off for the frame and checks the interrupt
-once per chunk instead (``poro_nerfstudio.viewer_frame.interrupts_between_chunks``). This renders test camera 0 of a
+once per chunk instead (``poro_nerfstudio.viewer.render_thread.interrupts_between_chunks``). This renders test camera 0 of a
 run at each ``--widths`` on a ``RenderStateMachine`` thread (``benchmarks.bench_render.on_viewer_thread``), in the
 moving (``low_move``) and resting (``high``) states, three ways, each twice, in the order line, bypass, none:
 
@@ -30,7 +30,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-import poro_nerfstudio.viewer_preview as viewer_preview  # noqa: E402
+import poro_nerfstudio.viewer.preview as viewer_preview  # noqa: E402
 from benchmarks.bench_render import frame_camera, load, on_viewer_thread  # noqa: E402
 
 

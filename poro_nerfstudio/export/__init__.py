@@ -1,0 +1,1 @@
+"""Export: outputs of a trained run. Camera paths, the level-set mesh and mesh silhouettes."""

@@ -1,0 +1,433 @@
+"""poro-nerfacto: nerfacto with the porosity model of ``docs/design.md`` and no proposal networks.
+
+One training step, for a batch of rays:
+
+1. intersect the rays with the scene box (bounded scenes) or the outer cascade of the occupancy grid (unbounded);
+2. march each ray on the ``delta0`` lattice, jittered in training, keeping only samples whose midpoints fall in
+   occupied cells of the occupancy grid (:mod:`poro_nerfstudio.sampling.occupancy_grid`); a ray with more samples than
+   ``max_samples_per_ray`` keeps one per run of consecutive samples, with the run's length (``thin_samples``);
+3. early termination: a no-grad pass of the rho head finds where each ray's transmittance falls below
+   ``early_stop_eps``; the samples after that are dropped before anything is differentiated;
+4. in training, the rho head (with grad) gives the logits ``a`` of the survivors (in rendering, the no-grad pass's own
+   outputs are kept), and the colour head runs on the survivors only;
+5. the porosity renderer (:mod:`poro_nerfstudio.rendering.transmittance`, :mod:`poro_nerfstudio.rendering.compositing`) composites them in log space;
+6. the loss is MSE on the composite or the MLE loss over termination events (:mod:`poro_nerfstudio.rendering.losses`).
+"""
+
+from __future__ import annotations
+
+from typing import Dict, List, Optional, Tuple
+
+import torch
+from jaxtyping import Float
+from torch import Tensor
+from torch.nn import Parameter
+
+from nerfstudio.cameras.camera_optimizers import CameraOptimizerConfig
+from nerfstudio.cameras.rays import RayBundle
+from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttributes, TrainingCallbackLocation
+from nerfstudio.models.base_model import Model
+from nerfstudio.utils import colormaps
+
+from poro_nerfstudio.rendering import compositing
+
+from poro_nerfstudio.models import diagnostics
+
+from poro_nerfstudio.engine import host_memory
+
+from poro_nerfstudio.rendering import losses
+
+from poro_nerfstudio.rendering import regularizers
+from poro_nerfstudio.fields.activation import matched_density_scale
+from poro_nerfstudio.fields.contraction import InfNormContraction
+from poro_nerfstudio.data.scene import SCENE_BOUNDED_KEY, SCENE_NEAR_KEY, SCENE_REGION_KEY, SCENE_SPREAD_KEY, SURROUND_SPREAD
+from poro_nerfstudio.fields.hash_field import PoroField, active_levels, initial_logit
+from poro_nerfstudio.sampling.geometry import ray_aabb_intersect
+from poro_nerfstudio.sampling.marching import march_rays
+from poro_nerfstudio.models.poro_nerfacto_config import PoroNerfactoModelConfig
+from poro_nerfstudio.sampling.occupancy_grid import OccupancyGrid
+from poro_nerfstudio.sampling.packed_samples import PackedSamples
+from poro_nerfstudio.viewer.projected_march import march_image
+from poro_nerfstudio.sampling.sample_selection import select_and_evaluate, select_for_shading, select_samples, thin_samples
+from poro_nerfstudio.rendering.transmittance import weights_from_logits_packed
+from poro_nerfstudio.viewer.render_thread import check_interrupt
+from poro_nerfstudio.viewer.preview import IMAGE_MARCH_PAIRS_PER_RAY, PREVIEW_MIN_WEIGHT, ViewerPreview
+
+DEFAULT_NEAR_PLANE = 0.05  # world units: the floor of the near plane, nerfacto's value
+
+class PoroNerfactoModel(ViewerPreview, Model):
+    """The poro-nerfacto model. See the module docstring for one step."""
+
+    config: PoroNerfactoModelConfig
+
+    def populate_modules(self) -> None:
+        super().populate_modules()
+        cfg = self.config
+        if cfg.retain_freed_memory:
+            host_memory.retain_freed_memory()
+        metadata = self.kwargs.get("metadata") or {}
+        self.bounded = bool(metadata.get(SCENE_BOUNDED_KEY, False)) if cfg.bounded is None else cfg.bounded
+        surround = float(metadata.get(SCENE_SPREAD_KEY, 0.0)) >= SURROUND_SPREAD  # else forward-facing
+        aabb = self._field_region(metadata, surround)
+        self._setup_region = aabb.clone()
+        self.register_load_state_dict_post_hook(PoroNerfactoModel._check_loaded_region)
+        self.near_plane = cfg.near_plane
+        if self.near_plane is None:
+            data_near = float(metadata.get(SCENE_NEAR_KEY, 0.0)) if not self.bounded and cfg.focus_region else 0.0
+            self.near_plane = max(DEFAULT_NEAR_PLANE, data_near)
+        diagonal = float((aabb[1] - aabb[0]).norm())
+        self.delta0 = cfg.delta0 if cfg.delta0 is not None else diagonal / 512
+        self.cone_angle = self._per_scene(cfg.cone_angle, 0.0, 1.0 / 256 if surround else 1.0 / 32)
+        shell = self._per_scene(cfg.shell_cone_angle, 0.0, max(1.0 / 32, self.cone_angle))
+        if 0 < shell < self.cone_angle:  # only reachable with cone_angle left to the data (the config checks the rest)
+            raise ValueError(
+                f"--pipeline.model.shell-cone-angle ({shell}) is below this scene's cone angle ({self.cone_angle}): the "
+                "shell is never marched finer than the cube. Raise it, pass 0 for no shell, or leave it unset."
+            )
+        self.shell_cone_angle = shell if shell > self.cone_angle else 0.0  # 0: no shell (march_rays' two phases)
+        background = None if cfg.background_color == "auto" else cfg.background_color
+        self.background_color = self._per_scene(background, "white", "random")
+        self.min_weight = self._per_scene(cfg.min_weight, 0.0, 1e-3)
+        self.max_samples_per_ray = self._per_scene(cfg.max_samples_per_ray, 0, 48)
+        self.eval_normals = self._per_scene(cfg.eval_normals, True, False)
+        self.viewer_preview_step = self._per_scene(cfg.viewer_preview_step, 2.0, 1.0)
+        self.max_res = self._per_scene(cfg.max_res, 1024, 512)
+        self.distortion_loss_mult = self._per_scene(cfg.distortion_loss_mult, 0.0, 0.01)
+        camera_mode = cfg.camera_optimizer_mode
+        if camera_mode == "auto":
+            camera_mode = "off"
+        self.camera_optimizer = CameraOptimizerConfig(mode=camera_mode).setup(
+            num_cameras=self.num_train_data, device="cpu"
+        )
+        self.field = self._make_field(aabb, diagonal)
+        levels = self._per_scene(cfg.grid_levels, 1, 4)
+        self.occupancy_grid = OccupancyGrid(aabb=aabb.flatten(), resolution=cfg.grid_resolution, levels=levels)
+        # The marcher's outer bound: the scene box, or the grid's outermost cascade (2^(levels-1) times the box).
+        centre, half = (aabb[0] + aabb[1]) / 2, (aabb[1] - aabb[0]) / 2 * 2 ** (levels - 1)
+        self.register_buffer("march_aabb", torch.cat([centre - half, centre + half]), persistent=False)
+        self.update_to_step(0)
+        self._setup_metrics()
+
+    def _make_field(self, aabb: Tensor, diagonal: float) -> PoroField:
+        """The field over the box ``aabb`` [2, 3] (``diagonal``: its length): the hash-grid :class:`PoroField`."""
+        cfg = self.config
+        use_appearance = cfg.use_appearance_embedding
+        bias = initial_logit(diagonal, self.delta0, cfg.init_accumulation)
+        return PoroField(
+            aabb=aabb,
+            num_levels=cfg.num_levels,
+            features_per_level=cfg.features_per_level,
+            log2_hashmap_size=cfg.log2_hashmap_size,
+            min_res=cfg.min_res,
+            max_res=self.max_res,
+            hidden_dim=cfg.hidden_dim,
+            geo_feat_dim=cfg.geo_feat_dim,
+            num_layers_color=cfg.num_layers_color,
+            hidden_dim_color=cfg.hidden_dim_color,
+            sh_degree=cfg.sh_degree,
+            spatial_distortion=None if self.bounded else InfNormContraction(),
+            num_images=self.num_train_data if use_appearance else 0,
+            appearance_embedding_dim=cfg.appearance_embedding_dim,
+            logit_bias=bias,
+            activation=cfg.field_activation,
+            delta0=self.delta0,
+            average_init_density=(
+                cfg.average_init_density if cfg.density_init == "nerfacto" else matched_density_scale(bias, self.delta0)
+            ),
+        )
+
+    def _field_region(self, metadata: dict, surround: bool) -> Tensor:
+        """The field's box [2, 3]: the scene box, or for an unbounded scene with ``focus_region`` the cube the
+        cameras look at (the data's ``SCENE_REGION_KEY``), scaled by ``focus_margin`` (its default: 2 when the
+        cameras go around the subject, ``surround``, else 1)."""
+        cfg = self.config
+        aabb = self.scene_box.aabb.float()
+        if not self.bounded and cfg.focus_region and SCENE_REGION_KEY in metadata:
+            view = torch.as_tensor(metadata[SCENE_REGION_KEY]).float().reshape(2, 3)
+            margin = cfg.focus_margin if cfg.focus_margin is not None else (2.0 if surround else 1.0)
+            centre, half = view.mean(dim=0), (view[1] - view[0]) / 2 * margin
+            aabb = torch.stack([centre - half, centre + half])
+        return aabb
+
+    def _setup_metrics(self) -> None:
+        from torchmetrics.functional import structural_similarity_index_measure
+        from torchmetrics.image import PeakSignalNoiseRatio
+
+        self.psnr = PeakSignalNoiseRatio(data_range=1.0)
+        self.ssim = structural_similarity_index_measure
+        # LPIPS only where its weights are already here: never download, never crash, never checkpoint it
+        # (it lives in a plain dict, outside the module tree, so it is not in the state dict).
+        self._lpips: dict = {}
+        if diagnostics.lpips_weights_available():
+            from torchmetrics.image.lpip import LearnedPerceptualImagePatchSimilarity
+
+            self._lpips["net"] = LearnedPerceptualImagePatchSimilarity(normalize=True)
+
+    def _per_scene(self, value, bounded, unbounded):
+        """``value`` when the user set it (not None), else this scene's default from the table in
+        :class:`~poro_nerfstudio.models.poro_nerfacto_config.PoroNerfactoModelConfig`'s docstring."""
+        if value is not None:
+            return value
+        return bounded if self.bounded else unbounded
+
+    @staticmethod
+    def _check_loaded_region(module: "PoroNerfactoModel", incompatible_keys) -> None:
+        """A checkpoint's field box must be the one this setup derived from the data (``delta0``, the marcher's
+        bounds and the near plane follow from it and are not saved)."""
+        loaded = module.field.aabb
+        if not torch.allclose(loaded.cpu(), module._setup_region.cpu(), atol=1e-5):
+            raise ValueError(
+                f"This checkpoint's scene region {loaded.flatten().tolist()} differs from the one derived from the "
+                f"data now {module._setup_region.flatten().tolist()}: it was trained with other data or an older "
+                "poro-nerfacto. Load it with the data and the region options it was trained with: checkpoints of "
+                "unbounded scenes trained before the focus margin existed need --pipeline.model.focus-margin "
+                "1, from before the focus region --pipeline.model.focus-region False."
+            )
+
+    # -- nerfstudio hooks -------------------------------------------------------------------------------------------
+    def get_param_groups(self) -> Dict[str, List[Parameter]]:
+        param_groups = {"fields": list(self.field.parameters())}
+        self.camera_optimizer.get_param_groups(param_groups=param_groups)
+        return param_groups
+
+    def update_to_step(self, step: int) -> None:
+        """State that follows the training step alone: the hash levels' coarse-to-fine window and the loss's schedule
+        (``mle_start_step``). nerfstudio calls this when it loads a checkpoint (``ns-eval``, ``ns-render``, resuming),
+        and the training callback before each step."""
+        cfg = self.config
+        self.field.set_active_levels(
+            active_levels(step, cfg.hash_anneal_start_levels, cfg.num_levels, cfg.hash_anneal_steps)
+        )
+        self.step = step
+
+    def get_training_callbacks(self, training_callback_attributes: TrainingCallbackAttributes) -> List[TrainingCallback]:
+        def update_occupancy_grid(step: int) -> None:
+            if not self.config.skip_empty_space:
+                return
+            self.occupancy_grid.update_every_n_steps(
+                step=step,
+                rho_fn=self.field.rho,
+                occ_thre=self.config.occ_thre,
+                ema_decay=self.config.occ_ema_decay,
+                warmup_steps=self.config.occ_warmup_steps,
+                n=self.config.occ_update_every,
+            )
+
+        if self.config.skip_empty_space and not self.bounded and self.config.mark_invisible_cells:
+            cameras = training_callback_attributes.pipeline.datamanager.train_dataset.cameras
+            self.occupancy_grid.mark_invisible_cells(
+                cameras.camera_to_worlds,
+                torch.cat([cameras.fx, cameras.fy, cameras.cx, cameras.cy], dim=-1),
+                torch.cat([cameras.width, cameras.height], dim=-1),
+            )
+        return [
+            TrainingCallback(
+                where_to_run=[TrainingCallbackLocation.BEFORE_TRAIN_ITERATION],
+                update_every_num_iters=1,
+                func=self.update_to_step,
+            ),
+            TrainingCallback(
+                where_to_run=[TrainingCallbackLocation.BEFORE_TRAIN_ITERATION],
+                update_every_num_iters=1,
+                func=update_occupancy_grid,
+            ),
+        ]
+
+    def background(self, num_rays: int, device: torch.device) -> Float[Tensor, "num_rays 3"]:
+        """The background each ray shows when it escapes (nerfstudio's semantics for "random")."""
+        bg = self.background_color
+        if bg == "random" and self.training:
+            # One colour per ray, used for the prediction and the target alike: nerfstudio's "random" semantics
+            # (blend_background_for_loss_computation) written as an ordinary per-ray background tensor.
+            return torch.rand(num_rays, 3, device=device)
+        if bg in ("last_sample", "random"):
+            bg = "black"  # last_sample: replaced by the samples' colours in get_outputs; black for rays with none
+        return compositing.get_background_color(bg, (num_rays, 3), device).expand(num_rays, 3)
+
+    def get_outputs(self, ray_bundle: RayBundle) -> Dict[str, Tensor | dict]:
+        """Render a batch of rays: the steps of the module docstring, one method each."""
+        check_interrupt()  # a viewer frame's chunk boundary: abandon the frame if the camera moved (viewer_frame)
+        if self.training:
+            self.camera_optimizer.apply_to_raybundle(ray_bundle)
+        rays_o = ray_bundle.origins.reshape(-1, 3)
+        rays_d = ray_bundle.directions.reshape(-1, 3)
+        camera_indices = ray_bundle.camera_indices.reshape(-1) if ray_bundle.camera_indices is not None else None
+        marched = self._march(rays_o, rays_d)
+        samples, logits, geo_features, weights = self._select_and_evaluate(marched)
+        colour_logits = self.field.colour_logits(
+            geo_features, rays_d[samples.ray_indices],
+            camera_indices[samples.ray_indices] if camera_indices is not None else None,
+        )
+        outputs = self._composite(samples, logits, colour_logits, weights)
+        weights, accumulation = outputs["samples"]["weights"], outputs["accumulation"]
+        outputs.update(diagnostics.sample_counts(marched, samples, weights, accumulation))
+        if not self.training and self.eval_normals:
+            t_far, step = self._far_ends(rays_o, rays_d), self.config.normals_step * self.delta0
+            preview = self._preview()
+            outputs.update(diagnostics.export_outputs(self.field, samples, weights, accumulation.detach(), t_far, step,
+                                                      with_normals=preview is None or preview.normals))  # fmt: skip
+        return outputs
+
+    @torch.no_grad()
+    def _march(self, rays_o: Tensor, rays_d: Tensor) -> PackedSamples:
+        """Steps 1-2: the marched samples in occupied cells (jittered in training; in rendering, and in training with
+        ``shell_in_training``, with coarser steps past the field's cube), thinned to the per-ray budget. A viewer's
+        moving frame scales the step and the cone angles by its ``step_scale``; the weights still normalise by
+        ``delta0`` (``tau = (delta / delta0) softplus(a)``), so it is a coarser quadrature of the same field."""
+        num_rays = rays_o.shape[0]
+        preview = None if self.training else self._preview()
+        scale = preview.step_scale if preview is not None else 1.0
+        t_min, t_max, hit = ray_aabb_intersect(rays_o, rays_d, self.march_aabb)
+        t_min = t_min.clamp(min=self.near_plane)
+        t_max = torch.where(hit, t_max.clamp(max=self.config.far_plane), t_min)
+        jitter = torch.rand(num_rays, device=rays_o.device) if self.training else False
+        shell_start, shell = None, self.shell_cone_angle if not self.training or self.config.shell_in_training else 0.0
+        if shell > 0:  # coarser steps once a ray has left the field's cube (level 0 of the grid)
+            _, t_exit, in_cube = ray_aabb_intersect(rays_o, rays_d, self.occupancy_grid.aabbs[0])
+            shell_start = torch.where(in_cube, t_exit, t_min)
+        marched = None
+        if preview is not None and preview.image is not None:  # the viewer's frame, all of it (no chunks)
+            marched = march_image(rays_o, rays_d, t_min, t_max, self.delta0 * scale, self.occupancy_grid, preview.image,
+                                  cone_angle=self.cone_angle * scale, shell_start=shell_start,
+                                  shell_cone_angle=shell * scale, max_pairs=IMAGE_MARCH_PAIRS_PER_RAY * num_rays)
+        if marched is None:
+            marched = march_rays(
+                rays_o, rays_d, t_min, t_max, self.delta0 * scale,
+                grid=self.occupancy_grid if self.config.skip_empty_space else None, jitter=jitter,
+                cone_angle=self.cone_angle * scale, shell_start=shell_start, shell_cone_angle=shell * scale,
+            )
+        t_starts, t_ends, ray_indices = marched
+        marched = PackedSamples(rays_o, rays_d, ray_indices, t_starts, t_ends, t_ends - t_starts)
+        thinned = thin_samples(ray_indices, t_starts, t_ends, num_rays, self.max_samples_per_ray, jitter=self.training)
+        if thinned is None:
+            return marched
+        rep, deltas, t_starts, t_ends = thinned
+        # The representative keeps its own midpoint; its step length is the run's (thin_samples).
+        return PackedSamples(rays_o, rays_d, ray_indices[rep], t_starts, t_ends, deltas, marched.t_mids[rep],
+                             marched_ray_indices=ray_indices)
+
+    def _select_and_evaluate(self, samples: PackedSamples) -> Tuple[PackedSamples, Tensor, Tensor, Optional[Tensor]]:
+        """Steps 3-4: early termination by a no-grad pass in rounds, then the field at the survivors: evaluated again
+        with autograd when it is on (training), the pass's own outputs when it is off (rendering). A moving frame
+        with a bake looks every sample up in it and shades only those of weight :data:`PREVIEW_MIN_WEIGHT` or more,
+        with the weights that keep each ray's accumulation (:func:`select_for_shading`); the last return value is
+        those weights, else None (the composite computes them from the logits)."""
+        criteria = dict(early_stop_eps=self.config.early_stop_eps, min_weight=self.min_weight)
+        args = (samples.positions, samples.ray_indices, samples.num_rays, samples.deltas, self.delta0)
+        if not torch.is_grad_enabled():
+            preview = None if self.training else self._preview()
+            if preview is not None and preview.volume is not None:
+                criteria["min_weight"] = max(self.min_weight, PREVIEW_MIN_WEIGHT)
+                keep, logits, geo_features, weights = select_for_shading(preview.volume.lookup, *args, **criteria)
+                return samples.subset(keep), logits, geo_features, weights
+            keep, logits, geo_features = select_and_evaluate(self.field.logits_and_features, *args, **criteria)
+            return samples.subset(keep), logits, geo_features, None
+        samples = samples.subset(select_samples(self.field.logits, *args, **criteria))
+        logits, geo_features = self.field.logits_and_features(samples.positions)
+        return samples, logits, geo_features, None
+
+    def _composite(self, samples: PackedSamples, logits: Tensor, colour_logits: Tensor,
+                   weights: Optional[Tensor] = None) -> Dict[str, Tensor | dict]:
+        """Step 5: weights (from the logits, unless given), colour over the background, accumulation and depth; and
+        the packed tensors the losses read (``outputs["samples"]``: a dict, so that whole-image rendering does not
+        try to reshape it)."""
+        ray_indices, num_rays = samples.ray_indices, samples.num_rays
+        if weights is None:
+            weights, _ = weights_from_logits_packed(logits, ray_indices, num_rays, deltas=samples.deltas,
+                                                    delta0=self.delta0)
+        colours = torch.sigmoid(colour_logits)
+        background = self.background(num_rays, logits.device)
+        if self.background_color == "last_sample":  # nerfacto's: the last surviving sample's colour, with gradient
+            background = compositing.last_sample_per_ray(colours, ray_indices, num_rays, background)
+        rgb = compositing.composite_rgb(
+            weights, colours, background, ray_indices=ray_indices, num_rays=num_rays, training=self.training
+        )  # in eval composite_rgb already clamps to [0, 1], as nerfstudio's renderer does
+        return {
+            "rgb": rgb,
+            "accumulation": compositing.accumulate_along_rays(weights, None, ray_indices=ray_indices, num_rays=num_rays),
+            # Clipped to the model's own [near, far], not to the batch's samples (nerfstudio's): an empty ray's depth
+            # is then the near plane whichever chunk of an image renders it.
+            "depth": compositing.expected_depth(weights, samples.t_mids, ray_indices=ray_indices, num_rays=num_rays,
+                                                near=self.near_plane, far=self.config.far_plane),
+            "samples": {
+                "logits": logits,
+                "colour_logits": colour_logits,
+                "deltas": samples.deltas,
+                "ray_indices": ray_indices,
+                "num_rays": num_rays,
+                "background": background,
+                "num_marched": samples.num_marched,
+                "weights": weights,
+                "t_starts": samples.t_starts,
+                "t_ends": samples.t_ends,
+            },
+        }
+
+    @torch.no_grad()
+    def _far_ends(self, rays_o: Tensor, rays_d: Tensor) -> Tensor:
+        """Where each ray leaves the marcher's box, within ``[near_plane, far_plane]`` (``far_plane`` for a ray that
+        misses it): the depth of an escaping ray in ``depth_with_background``."""
+        _, t_exit, hit = ray_aabb_intersect(rays_o, rays_d, self.march_aabb)
+        far = self.config.far_plane
+        return torch.where(hit, t_exit.clamp(min=self.near_plane, max=far), far)
+
+    def get_rgba_image(self, outputs: Dict[str, Tensor], output_name: str = "rgb") -> Tensor:
+        """Straight colour and alpha = accumulation (:func:`poro_nerfstudio.rendering.compositing.rgba_from_composite`); the
+        base model's reads a ``renderer_rgb`` this model does not have, and gives alpha 1 on a white background."""
+        rgb = outputs[output_name]
+        accumulation = outputs[output_name.replace("rgb", "accumulation")]
+        known = self.background_color != "last_sample"  # the last sample's colour is not in the outputs
+        background = self.background(1, rgb.device)[0] if known else None
+        return compositing.rgba_from_composite(rgb, accumulation, background)
+
+    def get_metrics_dict(self, outputs, batch) -> Dict[str, Tensor]:
+        gt_rgb = compositing.blend_background(batch["image"].to(self.device), outputs["samples"]["background"])
+        metrics = {"psnr": self.psnr(outputs["rgb"].detach(), gt_rgb), **diagnostics.sample_metrics(outputs)}
+        metrics["occupancy_fraction"] = torch.tensor(self.occupancy_grid.occupancy_fraction())
+        self.camera_optimizer.get_metrics_dict(metrics)
+        return metrics
+
+    def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, Tensor]:
+        image = batch["image"].to(self.device)
+        samples = outputs["samples"]
+        pred_rgb, gt_rgb = compositing.blend_background_for_loss_computation(
+            outputs["rgb"], outputs["accumulation"], image, samples["background"], training=self.training
+        )
+        cfg = self.config
+        if cfg.loss == "mse" or self.step < cfg.mle_start_step:
+            loss_dict = {"rgb_loss": losses.mse_loss(pred_rgb, gt_rgb)}
+        else:
+            per_ray = losses.mle_loss(
+                samples["logits"], samples["colour_logits"], gt_rgb, samples["background"], samples["ray_indices"],
+                samples["num_rays"], deltas=samples["deltas"], delta0=self.delta0,
+                temp=cfg.mle_temp, s=cfg.mle_s, eps=cfg.mle_eps,
+            )
+            loss_dict = {"mle_loss": per_ray.mean()}
+            if cfg.mle_mse_mult > 0:
+                loss_dict["rgb_loss"] = cfg.mle_mse_mult * losses.mse_loss(pred_rgb, gt_rgb)
+        if self.training and self.distortion_loss_mult > 0:
+            spacing = lambda t: regularizers.piecewise_spacing(t, self.near_plane, self.config.far_plane)  # noqa: E731
+            per_ray = regularizers.distortion_loss_packed(
+                samples["weights"], spacing(samples["t_starts"]), spacing(samples["t_ends"]), samples["ray_indices"],
+                samples["num_rays"],
+            )
+            loss_dict["distortion_loss"] = self.distortion_loss_mult * per_ray.mean()
+        if self.training:
+            self.camera_optimizer.get_loss_dict(loss_dict)
+        return loss_dict
+
+    def get_image_metrics_and_images(
+        self, outputs: Dict[str, Tensor], batch: Dict[str, Tensor]
+    ) -> Tuple[Dict[str, float], Dict[str, Tensor]]:
+        background = self.background(1, self.device)[0]
+        gt_rgb = compositing.blend_background(batch["image"].to(self.device), background)
+        lpips = self._lpips["net"].to(self.device) if "net" in self._lpips else None
+        metrics = diagnostics.image_metrics(
+            gt_rgb, outputs, self.psnr, self.ssim, lpips, self.occupancy_grid.occupancy_fraction()
+        )
+        images = {
+            "img": torch.cat([gt_rgb, outputs["rgb"]], dim=1),
+            "accumulation": colormaps.apply_colormap(outputs["accumulation"]),
+            "depth": colormaps.apply_depth_colormap(outputs["depth"], accumulation=outputs["accumulation"]),
+        }
+        return metrics, images
