@@ -41,7 +41,7 @@ from benchmarks.cli import DEFAULT_RESULTS_DIR
 from benchmarks.files import write_text
 from benchmarks.reports import fmt, markdown_header, markdown_table
 
-STEPS = ("_march", "_select_and_evaluate", "field.colour_logits", "_composite", "diagnostics.sample_counts",
+STEPS = ("march", "select_and_evaluate", "field.colour_logits", "composite", "diagnostics.sample_counts",
          "diagnostics.export_outputs")  # fmt: skip
 """The model's steps in ``get_outputs`` order (model.py), timed in the breakdown pass."""
 
@@ -144,7 +144,7 @@ def timed_steps(model, totals: Dict[str, float]):
 def measure(model, camera, repeats: int, viewer_state: Optional[str] = None) -> Dict[str, object]:
     """Frame times (one warm-up, then ``repeats``), the step breakdown (``repeats`` more frames) and sample counts;
     with ``viewer_state``, every frame rendered on one thread standing for the viewer's render thread in that state
-    (one thread for all of them, as the viewer's lives for the session: a thread per frame would time the start of a
+    (one thread for all of them, as the viewer keeps one while it runs: a thread per frame would time the start of a
     new OpenMP team each frame), and its PSNR against the exact frame."""
     if viewer_state is None:
         return _measure(model, camera, repeats)[0]
@@ -240,7 +240,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     camera = frame_camera(pipeline, args.camera, args.width)
     note = f"test camera {args.camera} at {int(camera.width[0, 0])}x{int(camera.height[0, 0])}"
     result = measure(pipeline.model, camera, args.repeats, args.viewer_state)
-    text = report(result, provenance.finish(facts), args.load_config or args.run_dir, note)
+    if args.load_config is not None:
+        run = provenance.shown_path(args.load_config, "--load-config")
+    else:
+        run = provenance.shown_path(args.run_dir, "--run-dir")
+    text = report(result, provenance.finish(facts), run, note)
     write_text(args.out_dir / f"render_frame_{args.name}.md", text)
     print(text)
     return 0

@@ -204,15 +204,19 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         config, note = train(folder, args.steps, args.runs_dir, args.method)
         extra_note = f"; {note}"
         name = args.name or folder.name.split("_every")[0]
+        shown = provenance.shown_path(config, "--runs-dir", under=args.runs_dir)
     elif args.run_dir is not None:
         config, scene, extra_note = None, f"harness run {args.run_dir.name}", ""
         name = args.name or args.run_dir.name
+        shown = provenance.shown_path(args.run_dir, "--run-dir")
     else:
-        config, scene, extra_note = args.load_config, str(args.load_config), ""
+        shown = provenance.shown_path(args.load_config, "--load-config")
+        config, scene, extra_note = args.load_config, shown, ""
         name = args.name or "run"
     for level in args.levels:
         check_level(level)
-    result = score(config, args.resolution, args.levels, run_dir=args.run_dir)
+    # the report and the summary name the run as the command does (a machine-local path as its placeholder)
+    result = {**score(config, args.resolution, args.levels, run_dir=args.run_dir), "config": shown}
     text = report(result, facts, scene + extra_note, args.resolution)
     write_text(args.out_dir / f"mesh_iou_{name}.md", text)
     summary = {k: result[k] for k in ("step", "render_iou", "silhouette_error", "floater_mass", "psnr")}

@@ -298,7 +298,8 @@ def write_report(out: Path, facts: Dict[str, str], work: Path, steps: int, photo
     """The Markdown report of :func:`run_recipe`'s results, written to ``out``; returns its text."""
     times, scores, poses, split = res["times"], res["scores"], res["poses"], res["split"]
     report = [markdown_header("A user's own capture: horns' photos through ns-process-data, then poro-nerfacto",
-                              facts, [f"work folder: `{work}` (logs under `logs/`)",
+                              facts, [f"work folder: `{provenance.shown_path(work, '--work-dir')}` (logs under "
+                                      "`logs/`)",
                                       f"{steps} training steps per run, one run at a time"])]  # fmt: skip
     report.append("\n## ns-process-data\n")
     report.append(markdown_table(
@@ -358,7 +359,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except StepFailed as e:
         print(e, file=sys.stderr)
         return 1
-    print(write_report(args.out.resolve(), provenance.finish(facts), work, args.steps, len(photos), res))
+    print(write_report(args.out.resolve(), provenance.finish(facts), args.work_dir, args.steps, len(photos), res))
     return 0
 
 

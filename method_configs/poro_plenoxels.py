@@ -14,7 +14,7 @@ from nerfstudio.engine.schedulers import ExponentialDecaySchedulerConfig
 from nerfstudio.plugins.types import MethodSpecification
 
 from poro_nerfstudio.method_configs.poro_nerfacto import poro_nerfacto
-from poro_nerfstudio.models.poro_plenoxels_config import PoroPlenoxelsModelConfig, RowSparseAdamOptimizerConfig
+from poro_nerfstudio.models.poro_plenoxels import PoroPlenoxelsModelConfig, RowSparseAdamOptimizerConfig
 
 
 def _grid_optimizer() -> dict:

@@ -16,7 +16,7 @@ One training step, for a batch of rays:
 
 from __future__ import annotations
 
-from typing import Dict, List, Optional, Tuple
+from typing import TYPE_CHECKING, Callable, Dict, List, Optional, Tuple
 
 import torch
 from jaxtyping import Float
@@ -29,31 +29,32 @@ from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttrib
 from nerfstudio.models.base_model import Model
 from nerfstudio.utils import colormaps
 
-from poro_nerfstudio.rendering import compositing
-
-from poro_nerfstudio.models import diagnostics
-
 from poro_nerfstudio.engine import host_memory
-
-from poro_nerfstudio.rendering import losses
-
-from poro_nerfstudio.rendering import regularizers
 from poro_nerfstudio.fields.activation import matched_density_scale
 from poro_nerfstudio.fields.contraction import InfNormContraction
-from poro_nerfstudio.data.scene import SCENE_BOUNDED_KEY, SCENE_NEAR_KEY, SCENE_REGION_KEY, SCENE_SPREAD_KEY, SURROUND_SPREAD
 from poro_nerfstudio.fields.hash_field import PoroField, active_levels, initial_logit
+from poro_nerfstudio.models import diagnostics
+from poro_nerfstudio.models.scene_settings import resolve_scene_settings
+from poro_nerfstudio.rendering import compositing, losses, regularizers
+from poro_nerfstudio.rendering.transmittance import weights_from_logits_packed
 from poro_nerfstudio.sampling.geometry import ray_aabb_intersect
 from poro_nerfstudio.sampling.marching import march_rays
-from poro_nerfstudio.models.poro_nerfacto_config import PoroNerfactoModelConfig
 from poro_nerfstudio.sampling.occupancy_grid import OccupancyGrid
 from poro_nerfstudio.sampling.packed_samples import PackedSamples
-from poro_nerfstudio.viewer.projected_march import march_image
-from poro_nerfstudio.sampling.sample_selection import select_and_evaluate, select_for_shading, select_samples, thin_samples
-from poro_nerfstudio.rendering.transmittance import weights_from_logits_packed
-from poro_nerfstudio.viewer.render_thread import check_interrupt
-from poro_nerfstudio.viewer.preview import IMAGE_MARCH_PAIRS_PER_RAY, PREVIEW_MIN_WEIGHT, ViewerPreview
+from poro_nerfstudio.sampling.sample_selection import select_and_evaluate, select_samples, thin_samples
+from poro_nerfstudio.viewer.preview import ViewerPreview
 
-DEFAULT_NEAR_PLANE = 0.05  # world units: the floor of the near plane, nerfacto's value
+if TYPE_CHECKING:  # the config imports this module (its _target); the model only reads the config's fields
+    from poro_nerfstudio.models.poro_nerfacto_config import PoroNerfactoModelConfig
+
+Marcher = Callable[..., Optional[Tuple[Tensor, Tensor, Tensor]]]
+"""A replacement for :func:`~poro_nerfstudio.sampling.marching.march_rays` given to :meth:`PoroNerfactoModel.march`:
+called as ``marcher(rays_o, rays_d, t_min, t_max, step, cone_angle=, shell_start=, shell_cone_angle=)``, it returns
+``march_rays``' packed ``(t_starts, t_ends, ray_indices)``, or None to leave the rays to ``march_rays``."""
+
+Selection = Tuple[PackedSamples, Tensor, Tensor, Optional[Tensor]]
+"""The kept samples, their logits and geometry features, and their weights (None: computed from the logits)."""
+
 
 class PoroNerfactoModel(ViewerPreview, Model):
     """The poro-nerfacto model. See the module docstring for one step."""
@@ -65,42 +66,22 @@ class PoroNerfactoModel(ViewerPreview, Model):
         cfg = self.config
         if cfg.retain_freed_memory:
             host_memory.retain_freed_memory()
-        metadata = self.kwargs.get("metadata") or {}
-        self.bounded = bool(metadata.get(SCENE_BOUNDED_KEY, False)) if cfg.bounded is None else cfg.bounded
-        surround = float(metadata.get(SCENE_SPREAD_KEY, 0.0)) >= SURROUND_SPREAD  # else forward-facing
-        aabb = self._field_region(metadata, surround)
+        self.settings = resolve_scene_settings(cfg, self.kwargs.get("metadata"), self.scene_box.aabb)
+        s = self.settings
+        self.bounded, self.near_plane, self.delta0 = s.bounded, s.near_plane, s.delta0
+        self.cone_angle, self.shell_cone_angle = s.cone_angle, s.shell_cone_angle  # shell 0: march_rays' one phase
+        self.background_color, self.min_weight, self.max_samples_per_ray = (
+            s.background_color, s.min_weight, s.max_samples_per_ray)
+        self.eval_normals, self.viewer_preview_step, self.max_res = s.eval_normals, s.viewer_preview_step, s.max_res
+        self.distortion_loss_mult = s.distortion_loss_mult
+        aabb = s.region
         self._setup_region = aabb.clone()
         self.register_load_state_dict_post_hook(PoroNerfactoModel._check_loaded_region)
-        self.near_plane = cfg.near_plane
-        if self.near_plane is None:
-            data_near = float(metadata.get(SCENE_NEAR_KEY, 0.0)) if not self.bounded and cfg.focus_region else 0.0
-            self.near_plane = max(DEFAULT_NEAR_PLANE, data_near)
-        diagonal = float((aabb[1] - aabb[0]).norm())
-        self.delta0 = cfg.delta0 if cfg.delta0 is not None else diagonal / 512
-        self.cone_angle = self._per_scene(cfg.cone_angle, 0.0, 1.0 / 256 if surround else 1.0 / 32)
-        shell = self._per_scene(cfg.shell_cone_angle, 0.0, max(1.0 / 32, self.cone_angle))
-        if 0 < shell < self.cone_angle:  # only reachable with cone_angle left to the data (the config checks the rest)
-            raise ValueError(
-                f"--pipeline.model.shell-cone-angle ({shell}) is below this scene's cone angle ({self.cone_angle}): the "
-                "shell is never marched finer than the cube. Raise it, pass 0 for no shell, or leave it unset."
-            )
-        self.shell_cone_angle = shell if shell > self.cone_angle else 0.0  # 0: no shell (march_rays' two phases)
-        background = None if cfg.background_color == "auto" else cfg.background_color
-        self.background_color = self._per_scene(background, "white", "random")
-        self.min_weight = self._per_scene(cfg.min_weight, 0.0, 1e-3)
-        self.max_samples_per_ray = self._per_scene(cfg.max_samples_per_ray, 0, 48)
-        self.eval_normals = self._per_scene(cfg.eval_normals, True, False)
-        self.viewer_preview_step = self._per_scene(cfg.viewer_preview_step, 2.0, 1.0)
-        self.max_res = self._per_scene(cfg.max_res, 1024, 512)
-        self.distortion_loss_mult = self._per_scene(cfg.distortion_loss_mult, 0.0, 0.01)
-        camera_mode = cfg.camera_optimizer_mode
-        if camera_mode == "auto":
-            camera_mode = "off"
-        self.camera_optimizer = CameraOptimizerConfig(mode=camera_mode).setup(
+        self.camera_optimizer = CameraOptimizerConfig(mode=s.camera_optimizer_mode).setup(
             num_cameras=self.num_train_data, device="cpu"
         )
-        self.field = self._make_field(aabb, diagonal)
-        levels = self._per_scene(cfg.grid_levels, 1, 4)
+        self.field = self._make_field(aabb, float((aabb[1] - aabb[0]).norm()))
+        levels = s.grid_levels
         self.occupancy_grid = OccupancyGrid(aabb=aabb.flatten(), resolution=cfg.grid_resolution, levels=levels)
         # The marcher's outer bound: the scene box, or the grid's outermost cascade (2^(levels-1) times the box).
         centre, half = (aabb[0] + aabb[1]) / 2, (aabb[1] - aabb[0]) / 2 * 2 ** (levels - 1)
@@ -136,19 +117,6 @@ class PoroNerfactoModel(ViewerPreview, Model):
             ),
         )
 
-    def _field_region(self, metadata: dict, surround: bool) -> Tensor:
-        """The field's box [2, 3]: the scene box, or for an unbounded scene with ``focus_region`` the cube the
-        cameras look at (the data's ``SCENE_REGION_KEY``), scaled by ``focus_margin`` (its default: 2 when the
-        cameras go around the subject, ``surround``, else 1)."""
-        cfg = self.config
-        aabb = self.scene_box.aabb.float()
-        if not self.bounded and cfg.focus_region and SCENE_REGION_KEY in metadata:
-            view = torch.as_tensor(metadata[SCENE_REGION_KEY]).float().reshape(2, 3)
-            margin = cfg.focus_margin if cfg.focus_margin is not None else (2.0 if surround else 1.0)
-            centre, half = view.mean(dim=0), (view[1] - view[0]) / 2 * margin
-            aabb = torch.stack([centre - half, centre + half])
-        return aabb
-
     def _setup_metrics(self) -> None:
         from torchmetrics.functional import structural_similarity_index_measure
         from torchmetrics.image import PeakSignalNoiseRatio
@@ -162,13 +130,6 @@ class PoroNerfactoModel(ViewerPreview, Model):
             from torchmetrics.image.lpip import LearnedPerceptualImagePatchSimilarity
 
             self._lpips["net"] = LearnedPerceptualImagePatchSimilarity(normalize=True)
-
-    def _per_scene(self, value, bounded, unbounded):
-        """``value`` when the user set it (not None), else this scene's default from the table in
-        :class:`~poro_nerfstudio.models.poro_nerfacto_config.PoroNerfactoModelConfig`'s docstring."""
-        if value is not None:
-            return value
-        return bounded if self.bounded else unbounded
 
     @staticmethod
     def _check_loaded_region(module: "PoroNerfactoModel", incompatible_keys) -> None:
@@ -245,38 +206,45 @@ class PoroNerfactoModel(ViewerPreview, Model):
         return compositing.get_background_color(bg, (num_rays, 3), device).expand(num_rays, 3)
 
     def get_outputs(self, ray_bundle: RayBundle) -> Dict[str, Tensor | dict]:
-        """Render a batch of rays: the steps of the module docstring, one method each."""
-        check_interrupt()  # a viewer frame's chunk boundary: abandon the frame if the camera moved (viewer_frame)
+        """Render a batch of rays (nerfstudio's forward): the steps of the module docstring."""
         if self.training:
             self.camera_optimizer.apply_to_raybundle(ray_bundle)
+        return self.render_rays(ray_bundle)
+
+    def render_rays(self, ray_bundle: RayBundle, march: Optional[Callable[[Tensor, Tensor], PackedSamples]] = None,
+                    select: Optional[Callable[[PackedSamples], Selection]] = None,
+                    with_normals: bool = True) -> Dict[str, Tensor | dict]:
+        """The steps of the module docstring for ``ray_bundle``, one method each: :meth:`march`,
+        :meth:`select_and_evaluate`, the colour head, :meth:`composite`. ``march`` and ``select`` replace the first
+        two (same signatures; the viewer's moving frames pass coarser ones, :mod:`poro_nerfstudio.viewer.preview`);
+        ``with_normals`` False skips the "normals" output (NaN-filled) when ``eval_normals`` is on."""
         rays_o = ray_bundle.origins.reshape(-1, 3)
         rays_d = ray_bundle.directions.reshape(-1, 3)
         camera_indices = ray_bundle.camera_indices.reshape(-1) if ray_bundle.camera_indices is not None else None
-        marched = self._march(rays_o, rays_d)
-        samples, logits, geo_features, weights = self._select_and_evaluate(marched)
+        marched = (march or self.march)(rays_o, rays_d)
+        samples, logits, geo_features, weights = (select or self.select_and_evaluate)(marched)
         colour_logits = self.field.colour_logits(
             geo_features, rays_d[samples.ray_indices],
             camera_indices[samples.ray_indices] if camera_indices is not None else None,
         )
-        outputs = self._composite(samples, logits, colour_logits, weights)
+        outputs = self.composite(samples, logits, colour_logits, weights)
         weights, accumulation = outputs["samples"]["weights"], outputs["accumulation"]
         outputs.update(diagnostics.sample_counts(marched, samples, weights, accumulation))
         if not self.training and self.eval_normals:
             t_far, step = self._far_ends(rays_o, rays_d), self.config.normals_step * self.delta0
-            preview = self._preview()
             outputs.update(diagnostics.export_outputs(self.field, samples, weights, accumulation.detach(), t_far, step,
-                                                      with_normals=preview is None or preview.normals))  # fmt: skip
+                                                      with_normals=with_normals))
         return outputs
 
     @torch.no_grad()
-    def _march(self, rays_o: Tensor, rays_d: Tensor) -> PackedSamples:
+    def march(self, rays_o: Tensor, rays_d: Tensor, step_scale: float = 1.0,
+              marcher: Optional[Marcher] = None) -> PackedSamples:
         """Steps 1-2: the marched samples in occupied cells (jittered in training; in rendering, and in training with
-        ``shell_in_training``, with coarser steps past the field's cube), thinned to the per-ray budget. A viewer's
-        moving frame scales the step and the cone angles by its ``step_scale``; the weights still normalise by
-        ``delta0`` (``tau = (delta / delta0) softplus(a)``), so it is a coarser quadrature of the same field."""
+        ``shell_in_training``, with coarser steps past the field's cube), thinned to the per-ray budget.
+        ``step_scale`` > 1 scales the step and the cone angles; the weights still normalise by ``delta0`` (``tau =
+        (delta / delta0) softplus(a)``), so it is a coarser quadrature of the same field. ``marcher`` (a
+        :data:`Marcher`) is tried before ``march_rays``."""
         num_rays = rays_o.shape[0]
-        preview = None if self.training else self._preview()
-        scale = preview.step_scale if preview is not None else 1.0
         t_min, t_max, hit = ray_aabb_intersect(rays_o, rays_d, self.march_aabb)
         t_min = t_min.clamp(min=self.near_plane)
         t_max = torch.where(hit, t_max.clamp(max=self.config.far_plane), t_min)
@@ -285,17 +253,14 @@ class PoroNerfactoModel(ViewerPreview, Model):
         if shell > 0:  # coarser steps once a ray has left the field's cube (level 0 of the grid)
             _, t_exit, in_cube = ray_aabb_intersect(rays_o, rays_d, self.occupancy_grid.aabbs[0])
             shell_start = torch.where(in_cube, t_exit, t_min)
+        steps = dict(cone_angle=self.cone_angle * step_scale, shell_start=shell_start,
+                     shell_cone_angle=shell * step_scale)
         marched = None
-        if preview is not None and preview.image is not None:  # the viewer's frame, all of it (no chunks)
-            marched = march_image(rays_o, rays_d, t_min, t_max, self.delta0 * scale, self.occupancy_grid, preview.image,
-                                  cone_angle=self.cone_angle * scale, shell_start=shell_start,
-                                  shell_cone_angle=shell * scale, max_pairs=IMAGE_MARCH_PAIRS_PER_RAY * num_rays)
+        if marcher is not None:
+            marched = marcher(rays_o, rays_d, t_min, t_max, self.delta0 * step_scale, **steps)
         if marched is None:
-            marched = march_rays(
-                rays_o, rays_d, t_min, t_max, self.delta0 * scale,
-                grid=self.occupancy_grid if self.config.skip_empty_space else None, jitter=jitter,
-                cone_angle=self.cone_angle * scale, shell_start=shell_start, shell_cone_angle=shell * scale,
-            )
+            marched = march_rays(rays_o, rays_d, t_min, t_max, self.delta0 * step_scale, jitter=jitter,
+                                 grid=self.occupancy_grid if self.config.skip_empty_space else None, **steps)
         t_starts, t_ends, ray_indices = marched
         marched = PackedSamples(rays_o, rays_d, ray_indices, t_starts, t_ends, t_ends - t_starts)
         thinned = thin_samples(ray_indices, t_starts, t_ends, num_rays, self.max_samples_per_ray, jitter=self.training)
@@ -306,27 +271,20 @@ class PoroNerfactoModel(ViewerPreview, Model):
         return PackedSamples(rays_o, rays_d, ray_indices[rep], t_starts, t_ends, deltas, marched.t_mids[rep],
                              marched_ray_indices=ray_indices)
 
-    def _select_and_evaluate(self, samples: PackedSamples) -> Tuple[PackedSamples, Tensor, Tensor, Optional[Tensor]]:
+    def select_and_evaluate(self, samples: PackedSamples) -> Selection:
         """Steps 3-4: early termination by a no-grad pass in rounds, then the field at the survivors: evaluated again
-        with autograd when it is on (training), the pass's own outputs when it is off (rendering). A moving frame
-        with a bake looks every sample up in it and shades only those of weight :data:`PREVIEW_MIN_WEIGHT` or more,
-        with the weights that keep each ray's accumulation (:func:`select_for_shading`); the last return value is
-        those weights, else None (the composite computes them from the logits)."""
+        with autograd when it is on (training), the pass's own outputs when it is off (rendering). The weights
+        returned are None (the composite computes them from the logits)."""
         criteria = dict(early_stop_eps=self.config.early_stop_eps, min_weight=self.min_weight)
         args = (samples.positions, samples.ray_indices, samples.num_rays, samples.deltas, self.delta0)
         if not torch.is_grad_enabled():
-            preview = None if self.training else self._preview()
-            if preview is not None and preview.volume is not None:
-                criteria["min_weight"] = max(self.min_weight, PREVIEW_MIN_WEIGHT)
-                keep, logits, geo_features, weights = select_for_shading(preview.volume.lookup, *args, **criteria)
-                return samples.subset(keep), logits, geo_features, weights
             keep, logits, geo_features = select_and_evaluate(self.field.logits_and_features, *args, **criteria)
             return samples.subset(keep), logits, geo_features, None
         samples = samples.subset(select_samples(self.field.logits, *args, **criteria))
         logits, geo_features = self.field.logits_and_features(samples.positions)
         return samples, logits, geo_features, None
 
-    def _composite(self, samples: PackedSamples, logits: Tensor, colour_logits: Tensor,
+    def composite(self, samples: PackedSamples, logits: Tensor, colour_logits: Tensor,
                    weights: Optional[Tensor] = None) -> Dict[str, Tensor | dict]:
         """Step 5: weights (from the logits, unless given), colour over the background, accumulation and depth; and
         the packed tensors the losses read (``outputs["samples"]``: a dict, so that whole-image rendering does not

@@ -3,7 +3,9 @@
 poro-nerfacto has no proposal networks. It finds surfaces with a cascaded binary grid over the scene, as nerfacc's
 ``OccGridEstimator`` does on CUDA, here in pure torch. :class:`OccupancyGrid` holds, per cell, a running max of
 ``rho`` at ``delta0`` (``occupancy``) and the binary mask derived from it (``binaries``), updated on nerfacc's
-schedule (:meth:`OccupancyGrid.update_every_n_steps`; the update itself is :mod:`poro_nerfstudio.sampling.occupancy_update`).
+schedule (:meth:`OccupancyGrid.update_every_n_steps`, :meth:`OccupancyGrid.update`: one estimator object, as nerfacc's
+``OccGridEstimator``, and the only writer of its buffers; the update's steps are functions of tensors in
+:mod:`poro_nerfstudio.sampling.occupancy_update`).
 ``rho`` is bounded in [0, 1], so the test is plain: a cell is empty when its running max is below a threshold.
 
 Contract with the marcher (:mod:`poro_nerfstudio.sampling.marching`): :meth:`OccupancyGrid.occupied_xyz` says whether points
@@ -26,7 +28,8 @@ from torch import Tensor, nn
 
 from poro_nerfstudio.sampling.coarse_table import build_coarse_table, padded_coarse_index
 from poro_nerfstudio.sampling.geometry import cells_seen_by_cameras, enlarge_aabb
-from poro_nerfstudio.sampling.occupancy_update import RhoFn, update_grid
+from poro_nerfstudio.sampling import occupancy_update as update_math
+from poro_nerfstudio.sampling.occupancy_update import RhoFn
 
 __all__ = ["OccupancyGrid", "reference_occupied", "reference_occupied_point"]
 
@@ -280,19 +283,84 @@ class OccupancyGrid(nn.Module):
             flat += level * side**3
         return wide | table.reshape(-1).index_select(0, flat.reshape(-1)).reshape(flat.shape)
 
-    # -- update (poro_nerfstudio.sampling.occupancy_update) ---------------------------------------------------------------------
+    # -- update: the only writer of the buffers (the steps are poro_nerfstudio.sampling.occupancy_update's) ----------
     def update_every_n_steps(self, step: int, rho_fn: RhoFn, n: int = 16, **kwargs) -> None:
         """Every ``n`` steps (``step % n == 0``; nerfacc's schedule), one :meth:`update`; ``kwargs`` as there."""
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
             raise ValueError(f"n (the update period in steps) must be a positive int, got {n!r}; nerfacc uses 16.")
         if step % n == 0:
-            update_grid(self, step, rho_fn, **kwargs)
+            self.update(step, rho_fn, **kwargs)
 
-    def update(self, step: int, rho_fn: RhoFn, **kwargs) -> None:
-        """One update now, whatever the step: :func:`poro_nerfstudio.sampling.occupancy_update.update_grid` (``occ_thre``,
-        ``ema_decay``, ``warmup_steps``, ``chunk_size``; the running max, the cell draws, the distributed
-        broadcast)."""
-        update_grid(self, step, rho_fn, **kwargs)
+    @torch.no_grad()
+    def update(self, step: int, rho_fn: RhoFn, occ_thre: float = 0.01, ema_decay: float = 0.95,
+               warmup_steps: int = 256, chunk_size: int = 2**18) -> None:
+        """Re-evaluate ``rho`` in some of the grid's cells and re-derive its binary mask (nerfacc's ``_update``).
+
+        Before ``warmup_steps`` every cell of every level is evaluated; afterwards, per level, ``R^3 // 4`` cells drawn
+        uniformly (with replacement) plus the occupied cells (all of them, or ``R^3 // 4`` drawn from them when there
+        are more), deduplicated. Each evaluated cell ``c`` gets one point drawn uniformly inside it and
+
+        .. math::
+
+            \\text{occupancy}_c \\leftarrow \\max(\\text{ema\\_decay} \\cdot \\text{occupancy}_c,\\ \\rho(p_c))
+
+        (cells not evaluated keep their value: nerfacc decays only what it re-evaluates). Then
+        ``binaries = occupancy > min(occ_thre, mean(occupancy))``, the mean over all (visible) cells of all levels.
+
+        Cost per update, in ``rho_fn`` evaluations: ``levels * R^3`` in warm-up (2,097,152 for one 128^3 level),
+        then at most ``levels * R^3 / 2`` and in practice ``levels * (0.885 * R^3 / 4 + occupied)`` after
+        deduplication (the 1/4 uniform draws hit ``1 - e^{-1/4} = 22%`` distinct cells): ~0.47 M + occupied for
+        128^3. Deduplicating is where this is cheaper than nerfacc, which evaluates repeated draws again. Evaluated
+        in chunks of ``chunk_size`` points, so peak memory is one chunk of ``rho_fn``.
+
+        Example: a cell with occupancy 0.8 whose new sample gives rho 0.1 becomes ``max(0.95 * 0.8, 0.1) = 0.76``;
+        with ``rho`` 0 everywhere from then on, a cell evaluated at every update falls below ``occ_thre = 0.01``
+        after ``ceil(log(0.01 / 0.8) / log(0.95)) = 86`` updates.
+
+        Under ``torch.distributed`` (initialised, world size > 1: nerfstudio's ``--machine.num-devices N``) every rank
+        must march the same grid, but each rank draws its own cells and jitter (nerfstudio seeds rank ``r`` with
+        ``seed + r``), so each would carve a different one. Rank 0 updates and broadcasts ``occupancy`` and
+        ``binaries``; the other ranks skip the evaluation and receive them (:func:`~poro_nerfstudio.sampling.occupancy_update.distributed_rank`). A max all-reduce
+        of ``occupancy`` would undo the decay, and a shared seed gives one grid only where every rank computes bitwise
+        the same ``rho`` (``docs/reliability.md``). The broadcast is exact and costs 5 bytes per cell per update. The
+        grid's device must be one the process group's backend reduces on (CPU for gloo, CUDA for NCCL).
+
+        Args:
+            step: the trainer's step (below ``warmup_steps``: every cell is evaluated).
+            rho_fn: world positions [m, 3] (float32, on the grid's device) -> rho at ``delta0``, [m] or [m, 1],
+                in [0, 1] (the model passes ``sigmoid(logits)``). Called under ``torch.no_grad``.
+            occ_thre: threshold in rho units (clamped to the mean occupancy, as nerfacc).
+            ema_decay: decay of the running max per evaluation, in [0, 1].
+            warmup_steps: steps before which every cell is evaluated.
+            chunk_size: positions per ``rho_fn`` call.
+        """
+        update_math.check_update_args(occ_thre, ema_decay, chunk_size)
+        rank = update_math.distributed_rank()
+        if rank is None or rank == 0:
+            self._update_here(step, rho_fn, occ_thre, ema_decay, warmup_steps, chunk_size)
+        if rank is not None:
+            self.binaries = update_math.broadcast_from_rank_0(self.occupancy, self.binaries)
+
+    def _update_here(self, step: int, rho_fn: RhoFn, occ_thre: float, ema_decay: float, warmup_steps: int,
+                     chunk_size: int) -> None:
+        """The update of :meth:`update` on this process's grid, with this process's random stream."""
+        cells = self.cells_per_level
+        occupancy = self.occupancy.reshape(self.levels, cells)
+        all_visible = bool(self.visible.all())
+        for lvl in range(self.levels):
+            visible = None if all_visible else torch.nonzero(self.visible[lvl].reshape(-1))[:, 0]
+            if step < warmup_steps:
+                indices: Optional[Tensor] = visible
+                count = cells if visible is None else visible.shape[0]
+            else:
+                indices = update_math.cells_to_evaluate(self.binaries[lvl].reshape(-1), cells // 4, visible)
+                count = indices.shape[0]
+            for start in range(0, count, chunk_size):
+                stop = min(start + chunk_size, count)
+                idx = torch.arange(start, stop, device=occupancy.device) if indices is None else indices[start:stop]
+                rho = update_math.rho_in_cells(self.aabbs[lvl], self.resolution, idx, rho_fn, occupancy.dtype)
+                occupancy[lvl, idx] = torch.maximum(occupancy[lvl, idx] * ema_decay, rho)
+        self.binaries = update_math.binaries_from_occupancy(self.occupancy, self.visible, occ_thre, all_visible)
 
 
 def reference_occupied(grid: OccupancyGrid, positions: Float[Tensor, "n 3"]) -> Bool[Tensor, "n"]:

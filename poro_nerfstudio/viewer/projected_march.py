@@ -34,7 +34,6 @@ camera model.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Optional, Tuple
 
@@ -42,7 +41,8 @@ import torch
 from jaxtyping import Float, Int
 from torch import Tensor
 
-from poro_nerfstudio.sampling.marching import validate_march_inputs, march_lattice
+from poro_nerfstudio.sampling.march_inputs import validate_march_inputs
+from poro_nerfstudio.sampling.marching import march_lattice
 from poro_nerfstudio.sampling.occupancy_grid import OccupancyGrid
 
 PIXEL_PAD = 0.01

@@ -31,15 +31,15 @@ def test_every_step_is_timed_and_the_model_is_left_as_it_was():
     camera = small_camera()
     before = bench_render.render(model, camera)["rgb"]
     assert before.shape == (24, 24, 3) and (before < 0.99).any()  # the ball is in view
-    originals = (model._march, model._select_and_evaluate, model._composite, model.field.colour_logits,
+    originals = (model.march, model.select_and_evaluate, model.composite, model.field.colour_logits,
                  diagnostics.sample_counts, diagnostics.export_outputs)  # fmt: skip
     result = bench_render.measure(model, camera, repeats=2)
     assert len(result["times"]) == 2 and result["rays"] == 24 * 24
     assert set(result["steps"]) == set(bench_render.STEPS)
     assert all(v > 0 for v in result["steps"].values()), result["steps"]  # each step ran under its timer
     assert sum(result["steps"].values()) <= result["wrapped_frame_s"] * 1.001
-    assert "_march" not in vars(model) and "colour_logits" not in vars(model.field)  # the instance shadows are gone
-    after = (model._march, model._select_and_evaluate, model._composite, model.field.colour_logits,
+    assert "march" not in vars(model) and "colour_logits" not in vars(model.field)  # the instance shadows are gone
+    after = (model.march, model.select_and_evaluate, model.composite, model.field.colour_logits,
              diagnostics.sample_counts, diagnostics.export_outputs)  # fmt: skip
     assert after == originals
     assert torch.equal(bench_render.render(model, camera)["rgb"], before)

@@ -128,7 +128,7 @@ def test_checkpoint_of_a_grown_field_loads_into_a_fresh_one():
 def test_plenoxels_model_sets_up_on_a_bounded_box_and_refuses_an_unbounded_one():
     from nerfstudio.data.scene_box import SceneBox
 
-    from poro_nerfstudio.models.poro_plenoxels_config import PoroPlenoxelsModelConfig
+    from poro_nerfstudio.models.poro_plenoxels import PoroPlenoxelsModelConfig
     from poro_nerfstudio.data.scene import SCENE_BOUNDED_KEY
 
     box = SceneBox(aabb=torch.tensor([[-1.5] * 3, [1.5] * 3]))
@@ -154,7 +154,7 @@ def test_plenoxels_model_sets_up_on_a_bounded_box_and_refuses_an_unbounded_one()
     (dict(use_appearance_embedding=True), "appearance"),
 ])  # fmt: skip
 def test_bad_plenoxels_options_fail_when_the_config_is_built(kwargs, message):
-    from poro_nerfstudio.models.poro_plenoxels_config import PoroPlenoxelsModelConfig
+    from poro_nerfstudio.models.poro_plenoxels import PoroPlenoxelsModelConfig
 
     with pytest.raises(ValueError, match=message):
         PoroPlenoxelsModelConfig(**kwargs)

@@ -237,13 +237,13 @@ def test_the_viewers_line_tracer_is_off_inside_the_model_and_restored_after(ball
     """Inside the model's steps no trace function runs (the per-line tracer costs a Python call per line); the
     frame is the exact render; the tracer is back on the thread after the frame, for nerfstudio's own lines."""
     seen = []
-    march = ball_model._march
+    march = ball_model.march
 
     def spy(*args, **kwargs):
         seen.append(sys.gettrace())
         return march(*args, **kwargs)
 
-    ball_model._march = spy
+    ball_model.march = spy
     try:
         with torch.no_grad():
             exact = ball_model.get_outputs_for_camera(small_camera())
@@ -256,7 +256,7 @@ def test_the_viewers_line_tracer_is_off_inside_the_model_and_restored_after(ball
                     for key in exact:
                         assert torch.equal(outputs[key], exact[key]), key
     finally:
-        del ball_model._march
+        del ball_model.march
     assert seen and all(t is None for t in seen), seen
 
 
@@ -266,7 +266,7 @@ def test_an_interrupt_abandons_the_frame_at_the_next_chunk(ball_model):
     from nerfstudio.viewer_legacy.server import viewer_utils
 
     chunks = []
-    march, chunk = ball_model._march, ball_model.config.eval_num_rays_per_chunk
+    march, chunk = ball_model.march, ball_model.config.eval_num_rays_per_chunk
 
     def frame(thread):
         def first_chunk_moves_the_camera(*args, **kwargs):
@@ -274,7 +274,7 @@ def test_an_interrupt_abandons_the_frame_at_the_next_chunk(ball_model):
             thread.interrupt_render_flag = True  # what RenderStateMachine.action does on a move during "high"
             return march(*args, **kwargs)
 
-        ball_model._march = first_chunk_moves_the_camera
+        ball_model.march = first_chunk_moves_the_camera
         with torch.no_grad():
             return ball_model.get_outputs_for_camera(small_camera(16))  # 256 rays: 4 chunks of 64
 
@@ -282,7 +282,7 @@ def test_an_interrupt_abandons_the_frame_at_the_next_chunk(ball_model):
     try:
         result, after, tracer = _under_the_viewers_tracer(frame)
     finally:
-        del ball_model._march
+        del ball_model.march
         ball_model.config.eval_num_rays_per_chunk = chunk
     assert isinstance(result, viewer_utils.IOChangeException)
     assert len(chunks) == 1  # abandoned at the second chunk's check, not after the whole frame

@@ -1,5 +1,15 @@
 """Cost of the after-training outputs in whole-image rendering: the 25 test views of the README run, rendered with
-eval_normals on and off, alternating, 2 repeats each; median seconds per view."""
+eval_normals on and off, alternating, 2 repeats each; median seconds per view.
+
+Loads the README's run (``outputs/mic/poro-nerfacto/main/config.yml``) from the folder it was trained in,
+``$AFTER_TRAINING_WORK`` (default: the current folder), and prints, per setting, the median seconds per view and
+each repeat's, then whether the rgb is the same with and without normals (it must be). Run it under the CPU lock (it
+renders)::
+
+    AFTER_TRAINING_WORK=. python tools/after_training/eval_cost.py
+
+Results: ``docs/after_training.md`` (the cost of the normals).
+"""
 import time, statistics, torch
 from pathlib import Path
 from nerfstudio.utils.eval_utils import eval_setup

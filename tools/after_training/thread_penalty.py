@@ -1,9 +1,10 @@
-"""Measurement (fourteenth session): the same 200 px frame rendered on the main thread and on a second Python thread.
+"""Measurement: the same 200 px frame rendered on the main thread and on a second Python thread.
 
 nerfstudio's viewer renders on its own thread (``RenderStateMachine``). This renders test camera 0 of a run five
 times (after a warm-up) on the main thread, then on a new ``threading.Thread``, then on the main thread again, then on a
-new thread that first calls ``torch.set_num_threads(1)``, and on the main thread once more, and prints the median frame time with the process's minor page faults and user/system CPU seconds per frame
-(``getrusage``). Results: ``docs/after_training.md``, Viewer.
+new thread that first calls ``torch.set_num_threads(1)``, and on the main thread once more, and prints the median frame
+time with the process's minor page faults and user/system CPU seconds per frame (``getrusage``). Results:
+``docs/after_training.md``, Viewer. Run it under the CPU lock (it renders)::
 
     python tools/after_training/thread_penalty.py outputs/mic/poro-nerfacto/main/config.yml
 """

@@ -1,4 +1,4 @@
-"""Measurement (fifteenth session): what nerfstudio's render-interrupt line tracer costs a viewer frame.
+"""Measurement: what nerfstudio's render-interrupt line tracer costs a viewer frame.
 
 nerfstudio's ``RenderStateMachine._render_img`` calls the model inside ``SetTrace(self.check_interrupt)``: a Python
 trace function called on every line the frame executes. The model takes it off for the frame and checks the interrupt
