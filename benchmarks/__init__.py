@@ -1,6 +1,6 @@
-"""Benchmarks of poro-nerfacto: scripts, not tests. Run each from the repo root as a module, under the shared lock::
+"""Benchmarks of poro-nerfacto: scripts, not tests. Run each from the repo root as a module, one at a time (two timing runs on two cores distort each other)::
 
-    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.scoreboard --quick
+    python -m benchmarks.scoreboard --quick
 
 Study scripts (each writes its report, with the command that made it, under ``benchmarks/results``):
 
@@ -15,7 +15,7 @@ Study scripts (each writes its report, with the command that made it, under ``be
 - ``own_capture``: a user's own capture through ns-process-data; ``interrupted_resume``: Ctrl-C and resume;
 - ``harness``: the harness alone (rows only).
 
-Each script's docstring gives its command line. A path the command names outside the repo (``--runs-dir /tmp/...``)
+Each script's docstring gives its command line. A path the command names outside the repo (a machine-local runs folder)
 is written in the results as a placeholder (``--runs-dir RUNS``; ``provenance``).
 
 What they share: ``provenance`` (commit, machine, load, software, date, command: every report's header), ``runs``

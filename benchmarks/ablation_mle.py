@@ -27,9 +27,9 @@ command that made it.
 
 Usage::
 
-    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.ablation_mle --quick
-    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.ablation_mle
-    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.ablation_mle --field voxel --scenes lego_200 \
+    python -m benchmarks.ablation_mle --quick
+    python -m benchmarks.ablation_mle
+    python -m benchmarks.ablation_mle --field voxel --scenes lego_200 \
         --time-points 60,120,300,600 --meshes      # poro-plenoxels: ablation_mle_plenoxels.md, mesh_iou_*.md
 
 ``--meshes`` then scores each run's level-set meshes (:mod:`benchmarks.mesh_iou`) at its last point.

@@ -19,7 +19,7 @@ float32, ~3.5 and ~6.3 min in bfloat16 (its evaluations render under autocast to
 
 Usage::
 
-    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.activation_study --runs-dir /tmp/activation_runs \\
+    python -m benchmarks.activation_study --runs-dir benchmarks/runs/activation \\
         --data-root ../shared/data
 """
 

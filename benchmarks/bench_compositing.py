@@ -21,7 +21,7 @@ float32 global scan's cancellation against the total number of samples.
 Run from the repo root (timings must never overlap another benchmark); the report is
 :mod:`benchmarks.compositing_report`'s:
 
-    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.bench_compositing [--quick]
+    python -m benchmarks.bench_compositing [--quick]
 """
 
 from __future__ import annotations

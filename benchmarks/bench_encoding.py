@@ -10,8 +10,8 @@ everything the step allocates; the least of two processes is reported (one at 1e
 
 Run it under the shared lock (the machine is shared; timings of two benchmarks at once mean nothing):
 
-    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.bench_encoding            # writes results/encoding.md
-    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.bench_encoding --quick    # prints only
+    python -m benchmarks.bench_encoding            # writes results/encoding.md
+    python -m benchmarks.bench_encoding --quick    # prints only
 """
 
 from __future__ import annotations

@@ -19,8 +19,8 @@ over ours). Speed only: the values agree by construction of the tests (``tests/t
 
 Usage::
 
-    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.bench_field      # writes results/field.md
-    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.bench_field --quick --out /tmp/field.md
+    python -m benchmarks.bench_field      # writes results/field.md
+    python -m benchmarks.bench_field --quick --out field.md
 """
 
 from __future__ import annotations

@@ -15,7 +15,7 @@ peak RSS. Children run one after the other, off and on alternated, each method `
 
 Usage::
 
-    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.bench_host_memory     # writes results/host_memory.md
+    python -m benchmarks.bench_host_memory     # writes results/host_memory.md
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Benchmark: poro_nerfstudio.sampling.marching.march_rays on CPU, coarse-block pass vs flat candidates vs a torch DDA.
 
-Run (from the repo root, under the lock):  flock /tmp/poro_bench.lock python -m benchmarks.bench_occupancy 4 8 16
+Run (from the repo root):  python -m benchmarks.bench_occupancy 4 8 16
 (the coarse-block factors F to compare; default 8). It prints its Markdown tables; it writes no file.
 Scene: box [-1.5, 1.5]^3, grid 128^3 x 1 level, delta0 = diagonal / 512, 4096 rays from cameras on a sphere of
 radius 4 looking at the centre (40 deg field of view), jittered. Medians of REPEATS runs after one warm-up.

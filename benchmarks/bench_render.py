@@ -9,7 +9,7 @@ them with timers: their sum is the frame's time less nerfstudio's chunking and c
 
 Run (from the repo root, under the lock)::
 
-    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.bench_render \\
+    python -m benchmarks.bench_render \\
         --load-config outputs/mic/poro-nerfacto/main/config.yml --width 200 --name mic_200
 
 Writes ``benchmarks/results/render_frame_<name>.md`` (``--out-dir``), headed by the command that made it.

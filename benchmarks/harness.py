@@ -7,7 +7,7 @@ clock runs: :mod:`benchmarks.runs`; the methods: :mod:`benchmarks.methods`; the 
 
 Usage (the quick mode trains every method on the bundled 100x100 mic scene for 20 s and 40 s)::
 
-    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.harness --quick
+    python -m benchmarks.harness --quick
 """
 
 from __future__ import annotations

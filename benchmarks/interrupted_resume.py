@@ -4,7 +4,7 @@ One command, from the repository root (each ``ns-train`` is the README's main jo
 
 .. code-block:: bash
 
-    flock /tmp/poro_bench.lock python -m benchmarks.interrupted_resume --work-dir /tmp/interrupted_resume
+    python -m benchmarks.interrupted_resume --work-dir benchmarks/runs/interrupted_resume
 
 1. ``full``: the main job's ``ns-train poro-nerfacto`` (bundled scene, defaults, seed 42), uninterrupted.
 2. ``interrupted``: the same command; once its periodic checkpoint of step 500 exists it is left to train on for
@@ -95,7 +95,7 @@ def final_state(work: Path, timestamp: str) -> Dict[str, torch.Tensor]:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--work-dir", type=Path, default=Path("/tmp/interrupted_resume"))
+    parser.add_argument("--work-dir", type=Path, default=Path("benchmarks/runs/interrupted_resume"))
     parser.add_argument("--delay", type=float, default=15.0, help="seconds of training after the step-500 save")
     parser.add_argument("--tolerance-db", type=float, default=0.1)
     parser.add_argument("--report", type=Path, default=REPO / "benchmarks" / "results" / "interrupted_resume.md")

@@ -23,12 +23,12 @@ renderer dominate the time. Mesh precision is the fraction of the mesh's silhoue
 Usage (``--scene`` trains with ``ns-train`` first, into ``--runs-dir``, and reuses a run it trained there before;
 ``--load-config`` scores an existing run)::
 
-    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.mesh_iou --scene bundled --steps 1000
-    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.mesh_iou --scene lego_200 --steps 1200
-    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.mesh_iou --scene lego_200 --steps 1200 \
+    python -m benchmarks.mesh_iou --scene bundled --steps 1000
+    python -m benchmarks.mesh_iou --scene lego_200 --steps 1200
+    python -m benchmarks.mesh_iou --scene lego_200 --steps 1200 \
         --method poro-plenoxels --name lego_200_plenoxels
-    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.mesh_iou --load-config outputs/.../config.yml
-    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.mesh_iou --run-dir benchmarks/runs/<run_id> --name N
+    python -m benchmarks.mesh_iou --load-config outputs/.../config.yml
+    python -m benchmarks.mesh_iou --run-dir benchmarks/runs/<run_id> --name N
 
 Writes ``--out-dir``/``mesh_iou_<name>.md`` (the header facts, the summary, the per-view table) and ``.json`` (the
 summary), and prints the Markdown.

@@ -1,8 +1,8 @@
 """A user's own capture, end to end on a CPU: horns' photos without their poses -> ns-process-data -> ns-train
 poro-nerfacto -> ns-eval, against the same training on the given poses; then the videos and exports on the run.
 
-    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.own_capture --data-root ../shared/data \
-        --work-dir /tmp/own_capture
+    python -m benchmarks.own_capture --data-root ../shared/data \
+        --work-dir benchmarks/runs/own_capture
 
 Needs COLMAP (``apt-get install -y colmap``: Debian's 3.8, built without CUDA) and ffmpeg. ~16 minutes on 2 cores;
 run it under the CPU lock (it trains and renders). Every step is the nerfstudio command a user types, run in

@@ -31,8 +31,8 @@ resumed or only reported. A ``state.json`` of another layout (an older harness's
 the run folder and rerun); it is not converted. The code is not checked: each row records the commit it was
 evaluated at, and a run whose rows come from another commit is reused with a warning.
 
-Where it breaks: the clock measures wall time on a machine other processes may share; wrap every timing run in
-``flock /tmp/poro_bench.lock``. A resumed run re-seeds its random state, so it is not bit-identical to an
+Where it breaks: the clock measures wall time on a machine other processes may share; run one timing run at a time
+(``flock LOCKFILE python -m benchmarks...`` serialises them). A resumed run re-seeds its random state, so it is not bit-identical to an
 uninterrupted one. Points are reached at iteration boundaries, so a row's ``train_time_s`` is above its point by
 up to one iteration; curves and ratios use ``train_time_s``. The first iteration carries one-off costs (lazy
 initialisation; poro-nerfacto's first occupancy-grid update visits every cell) and took 20-60 s on the shared

@@ -32,8 +32,8 @@ only rewrites the report.
 
 Usage::
 
-    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.scoreboard --quick     # a few minutes, smoke test
-    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.scoreboard             # the full scoreboard
+    python -m benchmarks.scoreboard --quick     # a few minutes, smoke test
+    python -m benchmarks.scoreboard             # the full scoreboard
     ... -m benchmarks.scoreboard --scenes mic_200 --methods poro-nerfacto-mse nerfacto nerfacto-tuned \\
         --time-points 60,300,900 --method-time-points nerfacto=300,900 --method-eval-views nerfacto=3
 

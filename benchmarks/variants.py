@@ -44,8 +44,8 @@ iterations, one line per variant).
 
 Usage::
 
-    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.variants skipping
-    flock /tmp/poro_bench.lock .venv/bin/python -m benchmarks.variants field
+    python -m benchmarks.variants skipping
+    python -m benchmarks.variants field
     ... -m benchmarks.variants field --scenes mic_200 --points 60,120     # other scenes or budgets
 """
 

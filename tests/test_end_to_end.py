@@ -70,6 +70,7 @@ def test_entry_point_registers_method():
     assert type(spec.config.pipeline.model).__name__ == "PoroNerfactoModelConfig"
 
 
+@pytest.mark.slow
 def test_train_writes_weights_only_loadable_checkpoint(trained: Path):
     ckpts = sorted((trained / "nerfstudio_models").glob("step-*.ckpt"))
     assert [c.name for c in ckpts] == [f"step-{ITERS - 1:09d}.ckpt"]
@@ -81,6 +82,7 @@ def test_train_writes_weights_only_loadable_checkpoint(trained: Path):
     assert not list(trained.parent.glob("*.partial")), "no temporary checkpoint may be left behind"
 
 
+@pytest.mark.slow
 def test_eval_writes_psnr_and_ssim(trained: Path):
     out = trained / "eval.json"
     run([str(BIN / "ns-eval"), "--load-config", str(trained / "config.yml"), "--output-path", str(out)], cwd=trained)
@@ -91,6 +93,7 @@ def test_eval_writes_psnr_and_ssim(trained: Path):
     assert 0.0 <= results["ssim"] <= 1.0
 
 
+@pytest.mark.slow
 def test_render_dataset_writes_images(trained: Path):
     out = trained / "renders_dataset"
     run(
@@ -117,6 +120,7 @@ def test_render_interpolate_writes_images(trained: Path):
     assert len(frames) >= 24, "one frame per step between the 25 eval poses"
 
 
+@pytest.mark.slow
 def test_resume_continues_from_checkpoint(trained: Path, tmp_path: Path):
     ckpt_dir = trained / "nerfstudio_models"
     out = tmp_path / "resumed"
@@ -126,6 +130,7 @@ def test_resume_continues_from_checkpoint(trained: Path, tmp_path: Path):
     assert [c.name for c in resumed] == [f"step-{ITERS + 3:09d}.ckpt"], "training continued after the loaded step"
 
 
+@pytest.mark.slow
 def test_mle_loss_through_train_eval_render(tmp_path: Path):
     # The loss switch reaches the model through ns-train, is saved in config.yml, and the MLE run evaluates and
     # renders like the MSE one (ns-eval and ns-render rebuild the model from that config).
@@ -146,6 +151,7 @@ def test_mle_loss_through_train_eval_render(tmp_path: Path):
     assert len(sorted(renders.glob("test/rgb/*"))) == 25
 
 
+@pytest.mark.slow
 def test_missing_data_folder_is_a_clear_error(tmp_path: Path):
     missing = tmp_path / "no_such_scene"
     cmd = train_cmd(tmp_path, 1, "--data", str(missing))
@@ -163,6 +169,7 @@ def test_missing_data_folder_is_a_clear_error(tmp_path: Path):
         ("--pipeline.model.mle-temp", "0", "mle-temp must be >= 1.18e-38"),
     ],
 )
+@pytest.mark.slow
 def test_bad_config_values_are_clear_errors(tmp_path: Path, flag: str, value: str, message: str):
     proc = subprocess.run(
         train_cmd(tmp_path, 1, flag, value), cwd=tmp_path, capture_output=True, text=True, timeout=300
@@ -203,6 +210,7 @@ def test_plenoxels_entry_point_registers_method():
     assert type(spec.config.pipeline.model).__name__ == "PoroPlenoxelsModelConfig"
 
 
+@pytest.mark.slow
 def test_plenoxels_checkpoint_holds_the_grown_grid_and_its_moments(plenoxels_trained: Path):
     (ckpt,) = sorted((plenoxels_trained / "nerfstudio_models").glob("step-*.ckpt"))
     state = torch.load(ckpt, map_location="cpu", weights_only=True)
@@ -212,6 +220,7 @@ def test_plenoxels_checkpoint_holds_the_grown_grid_and_its_moments(plenoxels_tra
     assert moments["exp_avg"].shape == (PLENOXELS_GROWN**3, 12), "the optimiser's state must follow the growth"
 
 
+@pytest.mark.slow
 def test_plenoxels_eval_and_render_load_the_grown_grid(plenoxels_trained: Path):
     # ns-eval and ns-render build a fresh model at the first resolution (17) and load the 33^3 checkpoint into it.
     out = plenoxels_trained / "eval.json"
@@ -228,6 +237,7 @@ def test_plenoxels_eval_and_render_load_the_grown_grid(plenoxels_trained: Path):
     assert len(sorted(renders.glob("test/rgb/*"))) == 25 and len(sorted(renders.glob("test/depth/*"))) == 25
 
 
+@pytest.mark.slow
 def test_plenoxels_resume_past_the_growth_and_mle(plenoxels_trained: Path, tmp_path: Path):
     # Resuming loads the grown grid and its optimiser state into a trainer set up at 17^3 and trains on; the MLE
     # loss switch reaches the voxel model as it reaches poro-nerfacto's.

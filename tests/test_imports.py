@@ -43,6 +43,7 @@ LIGHT_MODULES = (
 
 
 @pytest.mark.parametrize("module", LIGHT_MODULES)
+@pytest.mark.slow
 def test_import_is_silent_and_light(module: str):
     name = module if module == "poro_nerfstudio" else f"poro_nerfstudio.{module}"
     code = (

@@ -37,6 +37,7 @@ SMALL_MODEL = (
 )  # the harness's wiring does not depend on the model's size; the test's run time does
 
 
+@pytest.mark.slow
 def test_harness_trains_resumes_and_skips(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
     from poro_nerfstudio.data.dataparsers import BUNDLED_SCENE
 

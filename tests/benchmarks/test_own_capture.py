@@ -100,6 +100,7 @@ def test_obb_args_describe_the_axis_aligned_box():
     assert args == ["--obb-center", 1.0, 0.5, 3.0, "--obb-rotation", 0, 0, 0, "--obb-scale", 4.0, 1.0, 2.0]
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(shutil.which("colmap") is None, reason="ns-process-data needs COLMAP: apt-get install -y colmap")
 @pytest.mark.skipif(not (HORNS / "images_8").is_dir(), reason=f"needs the shared data: {HORNS}")
 def test_own_photos_through_process_data_train_and_eval(tmp_path: Path):

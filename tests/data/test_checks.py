@@ -112,6 +112,7 @@ def test_blender_split_with_missing_image(tmp_path: Path):
         parser.get_dataparser_outputs("test")
 
 
+@pytest.mark.slow
 def test_ns_train_on_an_empty_frames_list_fails_before_training(tmp_path: Path):
     data = edit(tmp_path / "data", lambda meta: meta.update(frames=[]))
     (tmp_path / "out").mkdir()
@@ -193,6 +194,7 @@ def test_black_background_on_white_images_is_refused_and_other_cases_pass():
     check_background_matches_images("black", FakeDataset([torch.ones(10, 12, 4)] * 3))  # RGBA: the model blends it
 
 
+@pytest.mark.slow
 def test_ns_train_with_black_background_on_the_bundled_scene_fails_before_training(tmp_path: Path):
     """The bundled Blender scene's RGBA images are composited on white by the loader (alpha-color white): a black
     background is refused at setup, naming both fixes, and no step runs (no checkpoint)."""

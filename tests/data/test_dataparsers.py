@@ -119,6 +119,7 @@ def train(data: Path, out: Path) -> subprocess.CompletedProcess:
      (make_colmap, "ColmapDataParserConfig")],  # fmt: skip
     ids=["blender", "nerfstudio", "colmap"],
 )
+@pytest.mark.slow
 def test_ns_train_detects_layout(tmp_path, make, parser):
     data = make(tmp_path / "data")
     out = tmp_path / "out"
@@ -169,6 +170,7 @@ def test_missing_folder_and_colmap_without_images(tmp_path):
         detect_layout(data)
 
 
+@pytest.mark.slow
 def test_ns_train_on_unknown_folder_fails_before_training(tmp_path):
     (tmp_path / "empty").mkdir()
     out = tmp_path / "out"

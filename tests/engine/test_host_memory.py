@@ -47,6 +47,7 @@ def faults(mode: str) -> dict:
 
 
 @glibc_only
+@pytest.mark.slow
 def test_retained_memory_is_reused_without_page_faults():
     off, on = faults("off"), faults("on")
     assert on["applied"] is True and on["again"] is True  # idempotent: the second call reports the same

@@ -19,6 +19,8 @@ import pytest
 import torch
 from tests.test_end_to_end import flat, run, train_cmd
 
+pytestmark = pytest.mark.slow  # every test here trains or starts processes
+
 
 def interrupted_run(out: Path, sig: signal.Signals) -> tuple[subprocess.CompletedProcess, Path]:
     """Start ns-train, wait until it trains, send ``sig``; returns the finished process and the checkpoint folder."""

@@ -283,6 +283,7 @@ def assert_same_state(restored, saved, where: str) -> None:
         assert restored == saved, (where, restored, saved)
 
 
+@pytest.mark.slow
 def test_resume_restores_everything_and_the_next_steps_match_an_uninterrupted_run(tmp_path: Path):
     """Run A trains steps 0-5 and saves each step; run B, a fresh pipeline, resumes from step 3's checkpoint. B holds
     exactly the checkpoint's model (every key: nerfstudio's load would fall back to strict=False without a word),

@@ -20,6 +20,8 @@ import pytest
 import torch
 from tests.test_end_to_end import BIN, run
 
+pytestmark = pytest.mark.slow  # every test here trains or starts processes
+
 ITERS = 200  # ~30 s here: test PSNR ~25 dB, enough for an opaque mic; 12 steps (test_end_to_end) leave it hazy
 BOX = 1.5  # the Blender scene box, [-1.5, 1.5]^3
 # The mic's extent: the 0.5-99.5% range of the point cloud exported from the README's 1000-step run.

@@ -19,6 +19,8 @@ from pathlib import Path
 import pytest
 from tests.test_end_to_end import BIN, RAYS
 
+pytestmark = pytest.mark.slow  # every test here trains or starts processes
+
 STEPS = 300  # ~40 s with the viewer: the page must be polled while training runs, so not a few steps
 
 
