@@ -36,7 +36,7 @@ poro_nerfacto = MethodSpecification(
         pipeline=VanillaPipelineConfig(
             datamanager=PoroDataManagerConfig(
                 dataparser=PoroAutoDataParserConfig(),
-                train_num_rays_per_batch=2048,  # CPU: more, cheaper steps beat fewer big ones early on
+                train_num_rays_per_batch=None,  # by device: 2048 on a CPU, 4096 on a GPU (rays_per_batch_for)
                 eval_num_rays_per_batch=4096,
             ),
             model=PoroNerfactoModelConfig(),

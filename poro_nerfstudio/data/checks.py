@@ -154,7 +154,8 @@ def white_border_fraction(image) -> float:
     return white / max(1, sum(b.shape[0] for b in border))
 
 
-def check_background_matches_images(background: str, dataset, max_images: int = 8) -> None:
+def check_background_matches_images(background: str, dataset, max_images: int = 8,
+                                     dataparser: str = "poro-data") -> None:
     """:class:`DataError` when ``--pipeline.model.background-color black`` meets training images composited on white.
 
     The targets are the images as nerfstudio's dataset gives them (``get_image_float32``: an RGBA image is composited
@@ -182,5 +183,6 @@ def check_background_matches_images(background: str, dataset, max_images: int = 
         f"--pipeline.model.background-color black, but the training images are composited on white{how}: "
         f"{fraction:.0%} of the border pixels of {len(picks)} of them are white, so the model would learn white fog "
         "in front of a black background. Use --pipeline.model.background-color white (or auto); for RGBA images "
-        "(Blender scenes), --pipeline.datamanager.dataparser.alpha-color black composites them on black instead."
+        f"(Blender scenes), end the command with `{dataparser} --alpha-color black` (the dataparser's subcommand and "
+        "its option, after the other options) to composite them on black instead."
     )

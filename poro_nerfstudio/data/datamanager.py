@@ -9,16 +9,29 @@ records in the training dataset's metadata, from the training cameras (:mod:`por
   the user sets them;
 - the region an unbounded scene's field resolves finely (:func:`poro_nerfstudio.data.scene.focus_region`), and how far
   in front of the cameras that scene starts (:func:`poro_nerfstudio.data.scene.focus_near_plane`).
+
+Its batch size follows the device when left unset (:func:`rays_per_batch_for`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Type
+from typing import Optional, Type, Union
+
+import torch
 
 from nerfstudio.data.datamanagers.base_datamanager import VanillaDataManager, VanillaDataManagerConfig
 
 from poro_nerfstudio.data.scene import describe_scene
+
+CPU_RAYS_PER_BATCH = 2048  # on a CPU more, cheaper steps beat fewer big ones early on (docs/defaults.md)
+CUDA_RAYS_PER_BATCH = 4096  # nerfacto's
+
+
+def rays_per_batch_for(device: Union[str, torch.device]) -> int:
+    """The training batch when ``--pipeline.datamanager.train-num-rays-per-batch`` is unset: 2048 rays on a CPU,
+    nerfacto's 4096 on any other device."""
+    return CPU_RAYS_PER_BATCH if torch.device(device).type == "cpu" else CUDA_RAYS_PER_BATCH
 
 
 @dataclass
@@ -26,11 +39,18 @@ class PoroDataManagerConfig(VanillaDataManagerConfig):
     """nerfstudio's single-process datamanager, which also records where the scene is."""
 
     _target: Type = field(default_factory=lambda: PoroDataManager)
+    train_num_rays_per_batch: Optional[int] = None  # type: ignore[assignment]
+    """Rays per training batch. None: by device, 2048 on a CPU, 4096 (nerfacto's) on a GPU."""
 
 
 class PoroDataManager(VanillaDataManager):
     """``VanillaDataManager`` that writes ``poro_scene_bounded``, ``poro_scene_region`` and ``poro_scene_near`` into
     the training dataset's metadata (:func:`poro_nerfstudio.data.scene.describe_scene`)."""
+
+    def __init__(self, config: PoroDataManagerConfig, device: Union[torch.device, str] = "cpu", *args, **kwargs):
+        if config.train_num_rays_per_batch is None:
+            config.train_num_rays_per_batch = rays_per_batch_for(device)  # before nerfstudio's pixel sampler reads it
+        super().__init__(config, device, *args, **kwargs)
 
     def create_train_dataset(self):
         dataset = super().create_train_dataset()

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import os
 import random
+import warnings
 from pathlib import Path
 from typing import Any, Iterable, Optional
 
@@ -58,10 +59,19 @@ def rng_state() -> dict:
 
 
 def set_rng_state(state: dict) -> None:
-    """Restore what :func:`rng_state` returned (the CUDA streams only where CUDA is available)."""
+    """Restore what :func:`rng_state` returned. CUDA streams are restored on the devices this machine has, device
+    ``i`` from the checkpoint's ``i``-th stream: a checkpoint of 4 GPUs resumes on 1 (device 0's stream), on 8 (the
+    others keep their seeds) or on none (no CUDA stream restored); where the counts differ it warns, since the
+    resumed run then draws other CUDA numbers than an uninterrupted one."""
     torch.set_rng_state(state["torch"])
-    if state["cuda"] and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+    saved = state["cuda"]
+    if saved and torch.cuda.is_available():
+        visible = torch.cuda.device_count()
+        for device, stream in enumerate(saved[:visible]):
+            torch.cuda.set_rng_state(stream, device)
+        if len(saved) != visible:
+            warnings.warn(f"the checkpoint holds the random streams of {len(saved)} CUDA devices and this machine has "
+                          f"{visible}: restored {min(len(saved), visible)} of them.", stacklevel=2)
     version, internal, gauss = state["python"]
     random.setstate((version, tuple(internal), gauss))
     kind, keys, pos, has_gauss, cached = state["numpy"]

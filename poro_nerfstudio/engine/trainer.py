@@ -36,10 +36,20 @@ import torch
 
 from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackLocation
 from nerfstudio.engine.trainer import Trainer, TrainerConfig
+from nerfstudio.utils.decorators import check_main_thread
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from poro_nerfstudio.engine.checkpoints import checkpoint_to_load, report_missing, rng_state, set_rng_state, write_checkpoint
 from poro_nerfstudio.data.checks import check_background_matches_images
+
+
+def dataparser_subcommand(dataparser_config) -> str:
+    """The ``ns-train`` subcommand that selects this dataparser config (``poro-data`` for poro-nerfacto's default):
+    a dataparser's options are typed after it, e.g. ``... poro-data --alpha-color black``."""
+    from nerfstudio.configs.dataparser_configs import all_dataparsers
+
+    names = [name for name, config in all_dataparsers.items() if type(config) is type(dataparser_config)]
+    return names[0] if names else "poro-data"
 
 
 class NonFiniteError(RuntimeError):
@@ -48,14 +58,18 @@ class NonFiniteError(RuntimeError):
 
 def first_nonfinite(loss_dict: dict, named_parameters) -> Optional[str]:
     """What is not finite, first among the loss terms, then the gradients: ``"loss term 'rgb_loss' is nan"``,
-    ``"gradient of 'field.encoding.table' has 3 non-finite entries"``; None if everything is finite."""
+    ``"gradient of 'field.encoding.table' has 3 non-finite entries"``; None if everything is finite. One host sync
+    when everything is finite (the common case: one reduction over all the checks), more only to name the culprit."""
+    named = [(name, param.grad._values() if param.grad.is_sparse else param.grad)  # a voxel grid's sparse COO grad
+             for name, param in named_parameters if param.grad is not None]
+    checks = [torch.isfinite(value).all() for value in loss_dict.values()]
+    checks += [torch.isfinite(grad).all() for _, grad in named]
+    if not checks or bool(torch.stack(checks).all()):
+        return None
     for name, value in loss_dict.items():
         if not torch.isfinite(value).all():
             return f"loss term '{name}' is {value.detach().flatten()[0].item()}"
-    for name, param in named_parameters:
-        if param.grad is None:
-            continue
-        grad = param.grad._values() if param.grad.is_sparse else param.grad  # a voxel grid's sparse COO gradient
+    for name, grad in named:
         if not torch.isfinite(grad).all():
             return f"gradient of '{name}' has {(~torch.isfinite(grad)).sum().item()} non-finite entries"
     return None
@@ -159,7 +173,8 @@ class PoroTrainer(Trainer):
     def setup(self, test_mode="val") -> None:
         super().setup(test_mode=test_mode)
         model = self.pipeline.model
-        check_background_matches_images(str(model.background_color), self.pipeline.datamanager.train_dataset)
+        check_background_matches_images(str(model.background_color), self.pipeline.datamanager.train_dataset,
+                                        dataparser=dataparser_subcommand(self.config.pipeline.datamanager.dataparser))
         self.callbacks.append(
             TrainingCallback([TrainingCallbackLocation.AFTER_TRAIN_ITERATION], self._save_and_exit_if_interrupted)
         )
@@ -227,7 +242,10 @@ class PoroTrainer(Trainer):
                 "Try a smaller learning rate, training without --mixed-precision, or report the config."
             )
 
+    @check_main_thread
     def save_checkpoint(self, step: int) -> None:
+        """Write the checkpoint of ``step`` (:func:`~poro_nerfstudio.engine.checkpoints.write_checkpoint`), on rank 0
+        only: under DDP every rank shares the output folder (nerfstudio's ``check_main_thread``, as its own)."""
         if self._nonfinite:
             CONSOLE.print(f"[red]Not writing a checkpoint at step {step}: the state is not finite.")
             return

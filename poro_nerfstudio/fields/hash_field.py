@@ -45,7 +45,8 @@ def active_levels(step: int, start_levels: int, num_levels: int, anneal_steps: i
     return start_levels + (num_levels - start_levels) * min(max(step, 0) / anneal_steps, 1.0)
 
 
-def level_window(active: float, num_levels: int, features_per_level: int) -> Optional[Float[Tensor, "features"]]:
+def level_window(active: float, num_levels: int, features_per_level: int,
+                 device: Optional[torch.device] = None) -> Optional[Float[Tensor, "features"]]:
     r"""The coarse-to-fine window over the encoder's features (BARF's, linear; Lin et al. 2021):
 
     .. math::
@@ -55,11 +56,12 @@ def level_window(active: float, num_levels: int, features_per_level: int) -> Opt
     for ``active`` = :math:`\alpha`, repeated over each level's ``features_per_level`` features (the encoder's
     output is level-major). Levels below ``floor(alpha)`` pass, the next one is faded in, finer ones are zero, so the
     MLP first fits the coarse levels and sees each finer one as a small perturbation. ``None`` when every weight is 1
-    (no multiply). Example: ``alpha = 2.5``, 4 levels, 1 feature: ``[1, 1, 0.5, 0]``.
+    (no multiply; decided on the host, ``alpha >= L``, so no device is read). On ``device`` (default: torch's).
+    Example: ``alpha = 2.5``, 4 levels, 1 feature: ``[1, 1, 0.5, 0]``.
     """
-    weights = (active - torch.arange(num_levels, dtype=torch.float32)).clamp(0.0, 1.0)
-    if bool((weights == 1.0).all()):
+    if active >= num_levels:
         return None
+    weights = (active - torch.arange(num_levels, dtype=torch.float32, device=device)).clamp(0.0, 1.0)
     return weights.repeat_interleave(features_per_level)
 
 
@@ -161,8 +163,8 @@ class PoroField(nn.Module):
     def set_active_levels(self, active: float) -> None:
         """Weight the encoder's levels by :func:`level_window` (``active`` >= the number of levels: no window). Not
         saved with the model: the model sets it from the training step (``update_to_step``), also when loading."""
-        window = level_window(active, self.encoding.num_levels, self.encoding.features_per_level)
-        self.level_weights = None if window is None else window.to(self.encoding.table.device)
+        self.level_weights = level_window(active, self.encoding.num_levels, self.encoding.features_per_level,
+                                          device=self.encoding.table.device)
 
     def _encode(self, x: Tensor, position_grad: Optional[bool] = None) -> Tensor:
         """The hash grid's features of normalised positions, times the coarse-to-fine window if one is set."""

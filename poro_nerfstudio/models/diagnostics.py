@@ -43,7 +43,10 @@ def sample_counts(
     Example: one ray with weights ``[0.5, 0.5]`` (acc 1) has entropy ``log 2 = 0.693``; a ray with no samples 0.
     """
     num_rays = kept.num_rays
-    counted = lambda idx: torch.bincount(idx, minlength=num_rays).to(weights.dtype)[:, None]  # noqa: E731
+    def counted(idx: Tensor, where: Optional[Tensor] = None) -> Tensor:  # per-ray counts, with no host sync
+        ones = torch.ones(idx.shape[0], dtype=weights.dtype, device=idx.device) if where is None else where.to(weights.dtype)
+        return torch.zeros(num_rays, dtype=weights.dtype, device=idx.device).index_add_(0, idx, ones)[:, None]
+
     w = weights.detach()
     per_ray = lambda v: compositing.accumulate_along_rays(v, None, ray_indices=kept.ray_indices, num_rays=num_rays)  # noqa: E731
     acc = accumulation.detach()
@@ -52,7 +55,7 @@ def sample_counts(
     return {
         "marched_samples_per_ray": counted(marched.marched_ray_indices),
         "samples_per_ray": counted(kept.ray_indices),
-        "useful_samples_per_ray": counted(kept.ray_indices[w > USEFUL_WEIGHT]),
+        "useful_samples_per_ray": counted(kept.ray_indices, w > USEFUL_WEIGHT),
         "weight_entropy": entropy,
     }
 

@@ -64,8 +64,8 @@ class PoroNerfactoModel(ViewerPreview, Model):
     def populate_modules(self) -> None:
         super().populate_modules()
         cfg = self.config
-        if cfg.retain_freed_memory:
-            host_memory.retain_freed_memory()
+        if cfg.retain_freed_memory and torch.device(self.kwargs.get("device", "cpu")).type == "cpu":
+            host_memory.retain_freed_memory()  # process-wide, and only a CPU run's tensors live in host memory
         self.settings = resolve_scene_settings(cfg, self.kwargs.get("metadata"), self.scene_box.aabb)
         s = self.settings
         self.bounded, self.near_plane, self.delta0 = s.bounded, s.near_plane, s.delta0
@@ -248,7 +248,7 @@ class PoroNerfactoModel(ViewerPreview, Model):
         t_min, t_max, hit = ray_aabb_intersect(rays_o, rays_d, self.march_aabb)
         t_min = t_min.clamp(min=self.near_plane)
         t_max = torch.where(hit, t_max.clamp(max=self.config.far_plane), t_min)
-        jitter = torch.rand(num_rays, device=rays_o.device) if self.training else False
+        jitter = self.training  # march_rays draws torch.rand per ray (in [0, 1) by construction: nothing to check)
         shell_start, shell = None, self.shell_cone_angle if not self.training or self.config.shell_in_training else 0.0
         if shell > 0:  # coarser steps once a ray has left the field's cube (level 0 of the grid)
             _, t_exit, in_cube = ray_aabb_intersect(rays_o, rays_d, self.occupancy_grid.aabbs[0])
@@ -341,7 +341,7 @@ class PoroNerfactoModel(ViewerPreview, Model):
     def get_metrics_dict(self, outputs, batch) -> Dict[str, Tensor]:
         gt_rgb = compositing.blend_background(batch["image"].to(self.device), outputs["samples"]["background"])
         metrics = {"psnr": self.psnr(outputs["rgb"].detach(), gt_rgb), **diagnostics.sample_metrics(outputs)}
-        metrics["occupancy_fraction"] = torch.tensor(self.occupancy_grid.occupancy_fraction())
+        metrics["occupancy_fraction"] = self.occupancy_grid.binaries.float().mean()  # on the device: no host sync
         self.camera_optimizer.get_metrics_dict(metrics)
         return metrics
 

@@ -143,10 +143,11 @@ class PoroNerfactoModelConfig(ModelConfig):
     viewer_preview_fps: float = 20.0
     """The frame rate nerfstudio's viewer sizes its moving preview for (nerfstudio fixes 30); 0: nerfstudio's."""
     viewer_threads: int = 1
-    """torch threads on the viewer's render thread (a second OpenMP team beside training's); 0: torch's setting."""
+    """torch threads on the viewer's render thread, on a CPU (a second OpenMP team beside training's); 0: torch's."""
     # -- host
     retain_freed_memory: bool = True
-    """Keep freed host memory in the process between steps (glibc only; process-wide). False: leave malloc alone."""
+    """On a CPU, keep freed host memory in the process between steps (glibc only; process-wide). False: leave malloc
+    alone. Not applied on other devices."""
     # -- loss
     loss: Literal["mse", "mle"] = "mse"
     """Photometric loss: "mse" on the composite, or "mle" over where each ray terminates (docs/design.md)."""

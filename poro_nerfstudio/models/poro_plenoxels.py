@@ -22,6 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Dict, List, Tuple, Type
 
+import torch.distributed as dist
 from torch import Tensor
 from torch.nn import Parameter
 
@@ -45,8 +46,16 @@ class PoroPlenoxelsModel(PoroNerfactoModel):
     config: "PoroPlenoxelsModelConfig"  # defined below
 
     def _make_field(self, aabb: Tensor, diagonal: float) -> VoxelField:
-        """The voxel field over the scene box, at the first of ``grid_resolutions``; unbounded scenes are refused."""
+        """The voxel field over the scene box, at the first of ``grid_resolutions``; unbounded scenes, and several
+        processes (torch.distributed), are refused."""
         cfg = self.config
+        if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
+            raise ValueError(
+                f"poro-plenoxels trains on one process only, but this run has {dist.get_world_size()} "
+                "(--machine.num-devices): its voxel grids take sparse gradients, which DistributedDataParallel does "
+                "not reduce, and are replaced by larger ones when they grow, which DDP does not follow. Train it with "
+                "--machine.num-devices 1, or use poro-nerfacto on several devices."
+            )
         if not self.bounded:
             raise ValueError(
                 "poro-plenoxels covers the scene box with a voxel grid and has no contraction, but this scene is "

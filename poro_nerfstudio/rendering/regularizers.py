@@ -36,7 +36,7 @@ def piecewise_spacing(t: Tensor, near: float, far: float) -> Tensor:
     Example: ``near = 0.05, far = 1000``: ``t = 1`` gives ``(0.5 - 0.025) / (0.9995 - 0.025) = 0.4874``.
     """
     g = lambda x: torch.where(x < 1, x / 2, 1 - 1 / (2 * x))  # noqa: E731
-    lo, hi = g(torch.tensor(float(near))), g(torch.tensor(float(far)))
+    lo, hi = g(torch.tensor(float(near), device=t.device)), g(torch.tensor(float(far), device=t.device))
     return (g(t) - lo) / (hi - lo)
 
 

@@ -58,22 +58,26 @@ def check_packed(values: Tensor, ray_indices: Tensor, num_rays: int, name: str =
 
 
 def _packed_stats(ray_indices: Tensor, num_rays: int) -> Tuple[Tensor, Tensor, int, int]:
-    """``(starts, counts, longest, nonempty)`` of sorted int64 ``ray_indices``; checks sort and range (one sync)."""
+    """``(starts, counts, longest, nonempty)`` of sorted int64 ``ray_indices``; checks sort and range (one host
+    sync: the counts are scattered on the device, and the four numbers the host needs come back together)."""
     counts = torch.zeros(num_rays, dtype=torch.int64, device=ray_indices.device)
     if ray_indices.numel() == 0:
         return counts, counts, 0, 0
-    rays, ray_counts = torch.unique_consecutive(ray_indices, return_counts=True)
-    # Sorted if and only if the runs' values strictly increase: a check over rays, not samples.
-    unsorted = (rays[1:] <= rays[:-1]).any() if rays.numel() > 1 else rays.new_zeros(())
-    stats = torch.stack([unsorted.long(), ray_indices[0], ray_indices[-1], ray_counts.max()])
-    unsorted_, first, last, longest = stats.tolist()
-    if unsorted_ or first < 0 or last >= num_rays:
+    first, last = ray_indices[0], ray_indices[-1]
+    if ray_indices.numel() > 1:
+        unsorted = (ray_indices[1:] < ray_indices[:-1]).any()
+    else:
+        unsorted = ray_indices.new_zeros((), dtype=torch.bool)
+    # Out-of-range indices would make index_add_ fail before the check could name them: count clamped ones.
+    counts.index_add_(0, ray_indices.clamp(0, num_rays - 1), torch.ones_like(ray_indices))
+    stats = torch.stack([unsorted.long(), first, last, counts.max(), (counts > 0).sum()])
+    unsorted_, first_, last_, longest, nonempty = stats.tolist()
+    if unsorted_ or first_ < 0 or last_ >= num_rays:
         raise ValueError(
             "ray_indices must be sorted (non-decreasing, as nerfacc packs them) and lie in "
-            f"[0, num_rays={num_rays}); got first {first}, last {last}, sorted: {not unsorted_}; sort the samples by ray"
+            f"[0, num_rays={num_rays}); got first {first_}, last {last_}, sorted: {not unsorted_}; sort the samples by ray"
         )
-    counts.scatter_(0, rays, ray_counts)
-    return torch.cumsum(counts, 0) - counts, counts, longest, rays.numel()
+    return torch.cumsum(counts, 0) - counts, counts, longest, nonempty
 
 
 def packed_layout(ray_indices: Tensor, num_rays: int) -> "PackedLayout":

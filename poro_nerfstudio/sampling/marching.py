@@ -79,7 +79,7 @@ def coarse_factor(grid: OccupancyGrid, delta0: float, cone_angle: float = 0.0) -
     ``min_i s_i / (R delta0)``; with cone steps, :data:`CONE_COARSE_FACTOR`."""
     if cone_angle > 0:
         return CONE_COARSE_FACTOR
-    size = (grid.aabbs[0, 3:] - grid.aabbs[0, :3]).min().item()
+    size = grid.level0_min_side()
     return coarse_factor_for(size / grid.resolution / delta0)
 
 
@@ -100,7 +100,7 @@ def auto_block_steps(grid: OccupancyGrid, delta0: float, cone_angle: float, fact
     """
     if factor is None:
         factor = coarse_factor(grid, delta0, cone_angle)
-    size = (grid.aabbs[0, 3:] - grid.aabbs[0, :3]).min().item()
+    size = grid.level0_min_side()
     block = math.floor(size * factor / grid.resolution / delta0)
     if cone_angle > 0:
         block = min(block, math.floor(2 * factor / (math.sqrt(3) * grid.resolution * cone_angle)))

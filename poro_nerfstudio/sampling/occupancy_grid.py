@@ -188,6 +188,15 @@ class OccupancyGrid(nn.Module):
         lo_level, size = centre - half * scale, 2 * half * scale / res
         return lo_level + ijk * size, lo_level + (ijk + 1) * size
 
+    def level0_min_side(self) -> float:
+        """The shortest side of level 0's box (world units), on the host: read once per change of ``aabbs`` (a
+        checkpoint's load copies into it), so the marcher's per-step sizing needs no device read."""
+        key = (self.aabbs.data_ptr(), self.aabbs._version)
+        if getattr(self, "_min_side_key", None) != key:
+            self._min_side = float((self.aabbs[0, 3:] - self.aabbs[0, :3]).min())
+            self._min_side_key = key
+        return self._min_side
+
     def occupancy_fraction(self) -> float:
         """The fraction of cells marked occupied, over all levels (for logging)."""
         return self.binaries.float().mean().item()

@@ -45,12 +45,14 @@ class PackedSamples:
         return self.marched_ray_indices.shape[0]
 
     def subset(self, keep: Optional[Tensor]) -> "PackedSamples":
-        """The samples where ``keep`` (a bool mask) is True; all of them for None."""
+        """The samples where ``keep`` (a bool mask) is True; all of them for None. The mask becomes indices once
+        (one host sync), then every per-sample tensor is gathered with them (a mask per tensor would sync each)."""
         if keep is None:
             return self
+        index = torch.nonzero(keep)[:, 0]
         out = PackedSamples.__new__(PackedSamples)
         out.rays_o, out.rays_d, out.marched_ray_indices = self.rays_o, self.rays_d, self.marched_ray_indices
         for name in ("ray_indices", "t_starts", "t_ends", "deltas", "t_mids"):
-            setattr(out, name, getattr(self, name)[keep])
-        out._positions = None if self._positions is None else self._positions[keep]
+            setattr(out, name, getattr(self, name).index_select(0, index))
+        out._positions = None if self._positions is None else self._positions.index_select(0, index)
         return out

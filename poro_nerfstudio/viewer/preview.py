@@ -70,7 +70,7 @@ class ViewerPreview:
         frame = current_viewer_frame()
         if frame is None:
             return super().get_outputs_for_camera(camera, obb_box=obb_box)
-        threads = self.config.viewer_threads
+        threads = self.config.viewer_threads if self.device.type == "cpu" else 0  # CPU threads; a GPU frame needs none
         if threads and torch.get_num_threads() != threads:
             torch.set_num_threads(threads)  # this thread's OpenMP team only (the option's docstring says why)
         if self.config.viewer_preview_fps:

@@ -110,8 +110,8 @@ def _footprints(grid: OccupancyGrid, cells: Int[Tensor, "n"], image: PinholeImag
     clipped to the image; ``last < first`` when it falls outside)."""
     lo, hi = grid.cell_boxes(cells)
     c2w = image.camera_to_world.to(torch.float64)
-    corner = torch.stack([torch.where(torch.tensor([(c >> s) & 1 for s in (2, 1, 0)], dtype=torch.bool), hi, lo)
-                          for c in range(8)], 1)  # [n, 8, 3]
+    bits = torch.tensor([[(c >> s) & 1 for s in (2, 1, 0)] for c in range(8)], dtype=torch.bool, device=lo.device)
+    corner = torch.where(bits, hi[:, None], lo[:, None])  # [n, 8, 3]: corner c takes hi on the axes of c's bits
     cam = (corner - c2w[:, 3]) @ c2w[:, :3]  # R^T (p - o), the camera frame
     depth = -cam[..., 2]
     front = (depth > _BEHIND).all(1)

@@ -208,5 +208,5 @@ def test_ns_train_with_black_background_on_the_bundled_scene_fails_before_traini
     text = flat(proc.stdout + proc.stderr)
     assert ("--pipeline.model.background-color black, but the training images are composited on white (the data "
             "loader composites their alpha on white") in text, text[-3000:]  # fmt: skip
-    assert "--pipeline.datamanager.dataparser.alpha-color black" in text
+    assert "`poro-data --alpha-color black`" in text
     assert not list(tmp_path.rglob("*.ckpt"))

@@ -130,3 +130,62 @@ def test_ddp_training_keeps_parameters_and_grid_identical_across_ranks(tmp_path:
     n0, n1 = spawn(_pipeline_worker, tmp_path, sync=False)
     assert any(not torch.equal(n0[k], n1[k]) for k in grid_keys), "without the sync the ranks' grids differ"
     assert all(torch.equal(n0[k], n1[k]) for k in n0 if k not in grid_keys), "DDP alone keeps the parameters equal"
+
+
+def _shared_folder_worker(rank: int, init_file: Path, out: Path, phase: str) -> None:
+    """Two ranks with one output folder, as users run DDP: ``train`` 4 steps with a checkpoint every 2 (each rank
+    touches ``wrote<rank>`` when it writes one), ``resume`` from that folder (each rank saves what it loaded)."""
+    import copy
+
+    from nerfstudio.plugins.registry import discover_methods
+    from nerfstudio.scripts.train import _set_random_seed
+
+    import poro_nerfstudio.engine.trainer as trainer_module
+
+    _init(rank, init_file, sync=True)
+    _patch_nerfstudio_ddp_for_cpu()
+    write = trainer_module.write_checkpoint
+
+    def recorded_write(*args, **kwargs):
+        (out / f"wrote{rank}").touch()
+        return write(*args, **kwargs)
+
+    trainer_module.write_checkpoint = recorded_write
+    config = copy.deepcopy(discover_methods()[0]["poro-nerfacto"])
+    _set_random_seed(42 + rank)
+    config.output_dir, config.timestamp, config.vis = out / "shared", "run", "tensorboard"
+    config.experiment_name = "mic"
+    config.max_num_iterations, config.steps_per_save, config.train_epochs = 4, 2, None
+    config.steps_per_eval_batch = config.steps_per_eval_image = config.steps_per_eval_all_images = 10**6
+    config.pipeline.datamanager.train_num_rays_per_batch = 64
+    model = config.pipeline.model
+    model.num_levels, model.grid_resolution, model.delta0 = 4, 16, 0.05
+    if phase == "resume":
+        config.load_dir = out / "shared" / "mic" / "poro-nerfacto" / "run" / "nerfstudio_models"
+    trainer = config.setup(local_rank=rank, world_size=WORLD)
+    trainer.setup()
+    if phase == "train":
+        trainer.train()
+    state = {k: v.detach().clone() for k, v in trainer.pipeline.model.state_dict().items()}
+    torch.save({"state": state, "start_step": trainer._start_step}, out / f"{phase}{rank}.pt")
+    dist.barrier()
+    dist.destroy_process_group()
+
+
+@pytest.mark.filterwarnings("ignore")
+def test_ddp_ranks_share_one_output_folder_and_resume_from_it(tmp_path: Path):
+    """Only rank 0 writes checkpoints into the shared folder (every rank writing one file through one temporary path
+    would race); a resume from that folder gives every rank the trained state and the next step."""
+    out = tmp_path / "shared_run"
+    out.mkdir()
+    mp.spawn(_shared_folder_worker, args=(out / "init", out, "train"), nprocs=WORLD, join=True)
+    assert (out / "wrote0").exists() and not (out / "wrote1").exists(), "only rank 0 writes checkpoints"
+    checkpoints = sorted((out / "shared" / "mic" / "poro-nerfacto" / "run" / "nerfstudio_models").glob("*.ckpt"))
+    assert [c.name for c in checkpoints] == ["step-000000003.ckpt"]
+    mp.spawn(_shared_folder_worker, args=(out / "init2", out, "resume"), nprocs=WORLD, join=True)
+    trained = torch.load(out / "train0.pt", weights_only=True)["state"]
+    for rank in range(WORLD):
+        resumed = torch.load(out / f"resume{rank}.pt", weights_only=True)
+        assert resumed["start_step"] == 4
+        different = [k for k in trained if not torch.equal(trained[k], resumed["state"][k])]
+        assert different == [], (rank, different)

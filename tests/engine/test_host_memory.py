@@ -65,8 +65,8 @@ def test_without_glibc_nothing_changes(monkeypatch: pytest.MonkeyPatch):
     assert host_memory._applied is False  # remembered: later calls do not look again
 
 
-@pytest.mark.parametrize("flag", [True, False])
-def test_model_applies_it_only_when_asked(monkeypatch: pytest.MonkeyPatch, flag: bool):
+@pytest.mark.parametrize("flag, device", [(True, "cpu"), (False, "cpu"), (True, "cuda")])
+def test_model_applies_it_only_when_asked_and_on_a_cpu(monkeypatch: pytest.MonkeyPatch, flag: bool, device: str):
     import torch
     from nerfstudio.data.scene_box import SceneBox
 
@@ -76,5 +76,6 @@ def test_model_applies_it_only_when_asked(monkeypatch: pytest.MonkeyPatch, flag:
     calls = []
     monkeypatch.setattr(host_memory, "retain_freed_memory", lambda: calls.append(1) or True)
     cfg = PoroNerfactoModelConfig(retain_freed_memory=flag, num_levels=2, log2_hashmap_size=10, max_res=32)
-    cfg.setup(scene_box=SceneBox(aabb=torch.tensor([[-1.0] * 3, [1.0] * 3])), num_train_data=2, metadata={})
-    assert calls == ([1] if flag else [])
+    cfg.setup(scene_box=SceneBox(aabb=torch.tensor([[-1.0] * 3, [1.0] * 3])), num_train_data=2, metadata={},
+              device=device)  # as nerfstudio's pipeline passes it; the model is not moved here, so no GPU is needed
+    assert calls == ([1] if flag and device == "cpu" else [])

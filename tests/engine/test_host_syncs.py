@@ -1,0 +1,67 @@
+"""Host syncs per training step, held to a committed budget (a GPU serialises the step at each one).
+
+:class:`benchmarks.host_syncs.HostSyncCounter` counts, on the CPU, the calls of this package's code that would stop
+the host on CUDA (``.item()``, ``bool(t)``, ``nonzero``, boolean-mask indexing, ...). ``benchmarks/results/
+train_step.md`` has the counts side by side with the code before the budget (40-45 per step).
+"""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import pytest
+import torch
+
+from benchmarks.host_syncs import HostSyncCounter
+from poro_nerfstudio.rendering.scan import packed_layout
+
+SYNC_BUDGET = 18
+"""Host syncs of one training step of the bundled scene past its first 100 steps, without a grid update (measured
+16-17: the marcher's sizes and kept blocks 5, the selection's rounds 6, the scans' layouts 4, the guard 1)."""
+SYNC_BUDGET_WITH_UPDATE = 22
+"""The same with the occupancy grid's update (every ``occ_update_every`` steps; measured 20-21)."""
+
+
+def test_the_counter_counts_this_packages_syncs_and_only_those():
+    ray_indices = torch.tensor([0, 0, 1, 3])
+    with HostSyncCounter() as syncs:
+        packed_layout(ray_indices, 4)  # its checks read four numbers back, once
+        bool(ray_indices.sum() > 0)  # the test's own read: not this package's
+    assert syncs.count == 1, syncs.sites
+    assert all(site.startswith("rendering/scan.py:") for site in syncs.sites)
+
+
+@pytest.mark.slow
+def test_a_training_step_stays_within_the_sync_budget(tmp_path: Path):
+    from nerfstudio.engine.callbacks import TrainingCallbackLocation
+    from nerfstudio.plugins.registry import discover_methods
+
+    torch.manual_seed(42)
+    config = copy.deepcopy(discover_methods()[0]["poro-nerfacto"])
+    config.output_dir, config.timestamp, config.vis = tmp_path, "run", "tensorboard"
+    config.machine.device_type = "cpu"
+    config.max_num_iterations, config.steps_per_save = 10**6, 10**9
+    config.steps_per_eval_batch = config.steps_per_eval_image = config.steps_per_eval_all_images = 10**9
+    config.logging.local_writer.enable = False
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+
+    def step(s: int) -> None:
+        for where in (TrainingCallbackLocation.BEFORE_TRAIN_ITERATION, TrainingCallbackLocation.AFTER_TRAIN_ITERATION):
+            if where is TrainingCallbackLocation.AFTER_TRAIN_ITERATION:
+                trainer.train_iteration(s)
+            for callback in trainer.callbacks:
+                callback.run_callback_at_location(s, location=where)
+
+    for s in range(120):
+        step(s)
+    counts = []
+    for s in range(120, 124):  # one of them updates the grid (occ_update_every 4)
+        with HostSyncCounter() as syncs:
+            step(s)
+        counts.append((syncs.count, dict(syncs.sites)))
+    plain = min(c for c, _ in counts)
+    worst = max(c for c, _ in counts)
+    assert plain <= SYNC_BUDGET, counts
+    assert worst <= SYNC_BUDGET_WITH_UPDATE, counts
