@@ -105,7 +105,8 @@ def measure(args: argparse.Namespace) -> List[Dict[str, Any]]:
             lines = [line for line in out.stdout.splitlines() if line.startswith("RESULT ")]
             if out.returncode != 0 or not lines:
                 raise RuntimeError(f"child {label} failed:\n{out.stderr[-3000:]}")
-            result = {"label": label, "code": str(code), "round": round_, **json.loads(lines[-1][len("RESULT "):])}
+            shown = provenance.shown_path(Path(code).resolve(), "--code")
+            result = {"label": label, "code": shown, "round": round_, **json.loads(lines[-1][len("RESULT "):])}
             results.append(result)
             print(f"{label} round {round_}: median {1e3 * statistics.median(result['times']):.1f} ms/step, syncs "
                   f"{[s['count'] for s in result['syncs']]}", flush=True)
@@ -146,7 +147,8 @@ def main() -> int:
          f"fresh process; {args.warmup} untimed steps, then {args.steps} timed; checkouts alternated, {args.rounds} "
          "rounds", "syncs: host syncs counted from poro_nerfstudio's code (benchmarks.host_syncs) over "
          "occ_update_every steps after the timed ones: min (no grid update) and max (with one)",
-         "checkouts: " + ", ".join(f"{label} = {code}" for code, label in zip(args.code, args.labels))],
+         "checkouts: " + ", ".join(f"{label} = {provenance.shown_path(Path(code).resolve(), '--code')}"
+                                   for code, label in zip(args.code, args.labels))],
     )
     md += markdown_table(["code", "round", "steps", "median ms/step", "rays/s", "syncs/step", "with update"],
                          table(results))

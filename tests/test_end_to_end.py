@@ -56,9 +56,10 @@ def train_cmd(out: Path, iters: int, *extra: str) -> list[str]:
 def trained(tmp_path_factory) -> Path:
     """One short ns-train run on the bundled scene (no --data); returns the run folder."""
     out = tmp_path_factory.mktemp("e2e")
-    run(train_cmd(out, ITERS), cwd=out)
+    proc = run(train_cmd(out, ITERS), cwd=out)
     run_dir = out / "mic" / "poro-nerfacto" / "run"
     assert (run_dir / "config.yml").is_file()
+    (run_dir / "train_output.txt").write_text(proc.stdout + proc.stderr)
     return run_dir
 
 
@@ -68,6 +69,14 @@ def test_entry_point_registers_method():
     spec = names["poro-nerfacto"].load()
     assert spec.config.method_name == "poro-nerfacto"
     assert type(spec.config.pipeline.model).__name__ == "PoroNerfactoModelConfig"
+
+
+@pytest.mark.slow
+def test_training_starts_by_saying_what_it_chose_for_the_scene(trained: Path):
+    text = flat((trained / "train_output.txt").read_text())
+    assert ("Scene: bounded (every camera outside the scene box). Field box [-1.5, -1.5, -1.5] to [1.5, 1.5, 1.5], no "
+            "contraction; near plane 0.05; hash grid 16 to 1024 over 8 levels; steps of 0.04; no sample budget; "
+            "background white; distortion loss 0; 12 iterations.") in text, text[-3000:]
 
 
 @pytest.mark.slow

@@ -173,6 +173,9 @@ class PoroTrainer(Trainer):
     def setup(self, test_mode="val") -> None:
         super().setup(test_mode=test_mode)
         model = self.pipeline.model
+        settings = getattr(model, "settings", None)  # poro-nerfacto's (and poro-plenoxels') per-scene choices
+        if settings is not None:
+            CONSOLE.print(settings.describe(model.field_description(), self.config.max_num_iterations))
         check_background_matches_images(str(model.background_color), self.pipeline.datamanager.train_dataset,
                                         dataparser=dataparser_subcommand(self.config.pipeline.datamanager.dataparser))
         self.callbacks.append(

@@ -34,7 +34,7 @@ from poro_nerfstudio.fields.activation import matched_density_scale
 from poro_nerfstudio.fields.contraction import InfNormContraction
 from poro_nerfstudio.fields.hash_field import PoroField, active_levels, initial_logit
 from poro_nerfstudio.models import diagnostics
-from poro_nerfstudio.models.scene_settings import resolve_scene_settings
+from poro_nerfstudio.models.scene_settings import SceneSettings, resolve_scene_settings
 from poro_nerfstudio.rendering import compositing, losses, regularizers
 from poro_nerfstudio.rendering.transmittance import weights_from_logits_packed
 from poro_nerfstudio.sampling.geometry import ray_aabb_intersect
@@ -66,7 +66,7 @@ class PoroNerfactoModel(ViewerPreview, Model):
         cfg = self.config
         if cfg.retain_freed_memory and torch.device(self.kwargs.get("device", "cpu")).type == "cpu":
             host_memory.retain_freed_memory()  # process-wide, and only a CPU run's tensors live in host memory
-        self.settings = resolve_scene_settings(cfg, self.kwargs.get("metadata"), self.scene_box.aabb)
+        self.settings: SceneSettings = resolve_scene_settings(cfg, self.kwargs.get("metadata"), self.scene_box.aabb)
         s = self.settings
         self.bounded, self.near_plane, self.delta0 = s.bounded, s.near_plane, s.delta0
         self.cone_angle, self.shell_cone_angle = s.cone_angle, s.shell_cone_angle  # shell 0: march_rays' one phase
@@ -116,6 +116,11 @@ class PoroNerfactoModel(ViewerPreview, Model):
                 cfg.average_init_density if cfg.density_init == "nerfacto" else matched_density_scale(bias, self.delta0)
             ),
         )
+
+    def field_description(self) -> str:
+        """The field's resolution in words, for the line training prints (:meth:`SceneSettings.describe`)."""
+        cfg = self.config
+        return f"hash grid {cfg.min_res} to {self.max_res} over {cfg.num_levels} levels"
 
     def _setup_metrics(self) -> None:
         from torchmetrics.functional import structural_similarity_index_measure

@@ -65,6 +65,10 @@ class PoroPlenoxelsModel(PoroNerfactoModel):
         logit = initial_logit(diagonal, self.delta0, cfg.init_accumulation)
         return VoxelField(aabb, cfg.grid_resolutions[0], sh_degree=cfg.sh_degree, logit_init=logit)
 
+    def field_description(self) -> str:
+        res = self.config.grid_resolutions
+        return f"voxel grid {res[0]}^3 vertices" + (f", growing to {res[-1]}^3" if len(res) > 1 else "")
+
     def resolution_at(self, step: int) -> int:
         """The grid's resolution for training step ``step``: ``grid_resolutions[i]`` for the ``i`` growth steps
         ``<= step``."""

@@ -52,6 +52,8 @@ class SceneSettings:
     bounded: bool
     surround: bool
     """The cameras go around the subject (unused for bounded scenes)."""
+    axis_spread: float
+    """The spread of the training cameras' optical axes (:func:`poro_nerfstudio.data.scene.axis_spread`)."""
     region: Tensor
     """The field's box, [2, 3]: the finely resolved cube (the occupancy grid's level 0)."""
     near_plane: float
@@ -68,6 +70,31 @@ class SceneSettings:
     distortion_loss_mult: float
     grid_levels: int
     camera_optimizer_mode: str
+
+    def describe(self, field: str, iterations: int) -> str:
+        """What the model chose for this scene, as one paragraph printed when training starts (each value is a
+        ``--pipeline.model.*`` option: set it to override the data's choice). ``field``: the field's resolution in
+        words (the model's :meth:`~poro_nerfstudio.models.poro_nerfacto.PoroNerfactoModel.field_description`).
+
+        Example (horns): ``Scene: unbounded, cameras facing the subject (axis spread 0.02). Finely resolved box
+        [-0.4, -0.3, -1.2] to [0.4, 0.3, -0.3] (focus region x 1), contracted outside it; near plane 1.54; hash grid
+        16 to 512 over 16 levels; steps of 0.0027 growing as 1/32 of the distance; ...``."""
+        lo, hi = (", ".join(f"{v:.3g}" for v in corner) for corner in self.region.tolist())
+        if self.bounded:
+            kind, box = "bounded (every camera outside the scene box)", f"Field box [{lo}] to [{hi}], no contraction"
+        else:
+            facing = "around the subject" if self.surround else "facing the subject"
+            kind = f"unbounded, cameras {facing} (axis spread {self.axis_spread:.2f})"
+            box = f"Finely resolved box [{lo}] to [{hi}], contracted outside it ({self.grid_levels} grid levels)"
+        steps = (f"steps of {self.delta0:.3g}" if self.cone_angle == 0 else
+                 f"steps of {self.delta0:.3g} growing as 1/{round(1 / self.cone_angle)} of the distance")
+        if self.shell_cone_angle > 0:
+            steps += f" (1/{round(1 / self.shell_cone_angle)} past the box when rendering)"
+        budget = f"at most {self.max_samples_per_ray} samples per ray" if self.max_samples_per_ray else "no sample budget"
+        return (f"Scene: {kind}. {box}; near plane {self.near_plane:.3g}; {field}; {steps}; {budget}; "
+                f"background {self.background_color}; distortion loss "
+                f"{self.distortion_loss_mult:g}; {iterations} iterations. Each is a --pipeline.model option "
+                "(docs/defaults.md).")
 
 
 def _per_scene(value, bounded: bool, if_bounded, if_unbounded):
@@ -115,6 +142,7 @@ def resolve_scene_settings(cfg, metadata: Optional[Mapping], scene_aabb: Tensor)
     return SceneSettings(
         bounded=bounded,
         surround=surround,
+        axis_spread=float(metadata.get(SCENE_SPREAD_KEY, 0.0)),
         region=region,
         near_plane=near_plane,
         delta0=cfg.delta0 if cfg.delta0 is not None else diagonal / 512,
