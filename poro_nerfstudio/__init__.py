@@ -17,6 +17,9 @@ Example::
 from __future__ import annotations
 
 import importlib
+import importlib.abc
+import importlib.machinery
+import sys
 from typing import Any
 
 __version__ = "0.1.0"
@@ -50,6 +53,52 @@ _EXPORTS = {
 _MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
 
 __all__ = sorted(_MODULE_OF)
+
+
+_MOVED = {
+    "activation": "fields.activation", "contraction": "fields.contraction", "hash_layout": "fields.hash_layout",
+    "encoding": "fields.hash_encoding", "spherical_harmonics": "fields.spherical_harmonics",
+    "trilinear": "fields.trilinear", "total_variation": "fields.total_variation", "field": "fields.hash_field",
+    "voxel_field": "fields.voxel_field", "scan": "rendering.scan", "transmittance": "rendering.transmittance",
+    "stop_probability": "rendering.stop_probability", "compositing": "rendering.compositing",
+    "losses": "rendering.losses", "regularizers": "rendering.regularizers", "normals": "rendering.normals",
+    "geometry": "sampling.geometry", "lattice": "sampling.lattice", "coarse_table": "sampling.coarse_table",
+    "occupancy": "sampling.occupancy_grid", "occupancy_update": "sampling.occupancy_update",
+    "marching": "sampling.marching", "sample_selection": "sampling.sample_selection",
+    "packed_samples": "sampling.packed_samples", "data_checks": "data.checks", "datamanager": "data.datamanager",
+    "scene": "data.scene", "trainer": "engine.trainer", "checkpoints": "engine.checkpoints",
+    "host_memory": "engine.host_memory", "row_adam": "engine.row_adam", "viewer_frame": "viewer.render_thread",
+    "viewer_preview": "viewer.preview", "preview_volume": "viewer.bake", "projected_march": "viewer.projected_march",
+    "model": "models.poro_nerfacto", "model_config": "models.poro_nerfacto_config",
+    "plenoxels_model": "models.poro_plenoxels", "plenoxels_config": "models.poro_plenoxels",
+    "diagnostics": "models.diagnostics", "camera_path": "export.camera_path", "level_set": "export.level_set",
+    "mesh_silhouette": "export.mesh_silhouette",
+}  # fmt: skip
+"""The flat modules of versions before the stage subpackages (2026-12-25) -> where they live now. A run's saved
+``config.yml`` names its classes by module (``!!python/object:poro_nerfstudio.model_config.PoroNerfactoModelConfig``),
+so those names keep importing (:class:`_MovedModules`); ``poro_nerfstudio.data``, once the dataparsers' module, is now
+the data stage: its two configs are re-exported there."""
+
+
+class _MovedModules(importlib.abc.MetaPathFinder, importlib.abc.Loader):
+    """Import ``poro_nerfstudio.<old name>`` as the module it became (:data:`_MOVED`): the same module object, so an
+    old run's config builds today's classes."""
+
+    def find_spec(self, fullname, path=None, target=None):
+        prefix, _, old = fullname.partition(".")
+        if prefix != "poro_nerfstudio" or old not in _MOVED:
+            return None
+        return importlib.machinery.ModuleSpec(fullname, self)
+
+    def create_module(self, spec):
+        return importlib.import_module(f"poro_nerfstudio.{_MOVED[spec.name.partition('.')[2]]}")
+
+    def exec_module(self, module) -> None:  # already executed under its new name
+        pass
+
+
+if not any(isinstance(finder, _MovedModules) for finder in sys.meta_path):
+    sys.meta_path.append(_MovedModules())  # after the path finders: today's modules are always found first
 
 
 def __getattr__(name: str) -> Any:

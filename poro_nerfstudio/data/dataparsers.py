@@ -123,6 +123,14 @@ def detect_layout(data: Path) -> tuple[str, Path]:
     )
 
 
+def moved_bundled_scene(data: Path) -> Path:
+    """The bundled scene, where a run saved before the stage subpackages names it (``poro_nerfstudio/scene_data/
+    mic_100``, now ``poro_nerfstudio/data/scene_data/mic_100``); any other path unchanged."""
+    if not Path(data).exists() and Path(data).parts[-3:] == ("poro_nerfstudio", "scene_data", "mic_100"):
+        return BUNDLED_SCENE
+    return data
+
+
 @dataclass
 class PoroAutoDataParserConfig(PoroBlenderDataParserConfig):
     """Reads ``--data`` in whichever layout it holds (see :func:`detect_layout`): Blender, nerfstudio or COLMAP.
@@ -137,6 +145,7 @@ class PoroAutoDataParserConfig(PoroBlenderDataParserConfig):
 
     def resolved(self):
         """The concrete parser config for ``self.data``."""
+        self.data = moved_bundled_scene(self.data)
         kind, path = detect_layout(self.data)
         if kind == "blender":
             return PoroBlenderDataParserConfig(data=self.data, alpha_color=self.alpha_color, test_every=self.test_every,
