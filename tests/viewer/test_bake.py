@@ -9,7 +9,7 @@ import torch
 
 from poro_nerfstudio.sampling.occupancy_grid import OccupancyGrid
 from poro_nerfstudio.viewer.bake import EMPTY_LOGIT, PreviewVolume, reference_lookup, subdivision_for
-from tests.sampling.test_occupancy_grid import random_sparse_grid
+from tests.sampling.grids import random_sparse_grid
 
 
 def smooth_field(positions: torch.Tensor):

@@ -16,7 +16,7 @@ from poro_nerfstudio.sampling.geometry import ray_aabb_intersect
 from poro_nerfstudio.sampling.marching import march_rays
 from poro_nerfstudio.sampling.occupancy_grid import OccupancyGrid
 from poro_nerfstudio.viewer.projected_march import PinholeImage, march_image, pinhole_rays
-from tests.sampling.test_occupancy_grid import random_sparse_grid
+from tests.sampling.grids import random_sparse_grid
 
 
 def look_at_camera(eye, target, width: int, height: int, focal: float, cx=None, cy=None, **extra) -> Cameras:
