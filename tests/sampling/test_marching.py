@@ -17,7 +17,8 @@ from poro_nerfstudio.sampling.geometry import ray_aabb_intersect
 from poro_nerfstudio.sampling.marching import march_rays, reference_march_rays
 from poro_nerfstudio.sampling.occupancy_grid import OccupancyGrid
 
-from tests.sampling.grids import F64, BOX, HYPO, random_sparse_grid, shared_sparse_grid, rays_towards_centre, adversarial_rays, bounds, assert_same_samples
+from tests.sampling.grids import (F64, BOX, HYPO, random_sparse_grid,
+                                  shared_sparse_grid, rays_towards_centre, adversarial_rays, bounds, assert_same_samples)
 
 
 # ----------------------------------------------------------------------------------------------------------------------

@@ -12,7 +12,7 @@ import torch
 from poro_nerfstudio.sampling.marching import march_rays
 from poro_nerfstudio.sampling.occupancy_grid import OccupancyGrid, reference_occupied
 
-from tests.sampling.grids import F64, BOX, cell_centres, random_sparse_grid, rays_towards_centre, bounds
+from tests.sampling.grids import (F64, BOX, cell_centres, random_sparse_grid, rays_towards_centre, bounds)
 
 
 def test_occupied_worked_example():
