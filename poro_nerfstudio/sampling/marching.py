@@ -107,33 +107,35 @@ def auto_block_steps(grid: OccupancyGrid, delta0: float, cone_angle: float, fact
     return max(1, min(block, MAX_BLOCK_STEPS))
 
 
+INFINITE_BOUNDS = (
+    "march_rays needs finite bounds: with grid=None every ray with t_max > t_min must have finite t_min and t_max "
+    "(clip to a far plane, or intersect with the scene box via ray_aabb_intersect); with a grid, t_min must be finite "
+    "and rays_d non-zero."
+)
+
+
 def _step_range(
     rays_o: Tensor, rays_d: Tensor, t_min: Tensor, t_max: Tensor, valid: Tensor, lattice: Lattice,
     grid: Optional[OccupancyGrid],
-) -> Tuple[Int[Tensor, "num_rays"], Int[Tensor, "num_rays"]]:
+) -> Tuple[Int[Tensor, "num_rays"], Int[Tensor, "num_rays"], Tensor]:
     """Per ray, a range of lattice steps ``[k_lo, k_hi)`` holding every step whose midpoint lies in ``[t_min, t_max)``
     (and, with a grid, in its outer box): ``count_below`` is within one step, so each end has one step of slack, and
     ``k_lo = 0`` without a grid. Empty (``k_lo == k_hi``) for rays that are not ``valid`` or miss the grid's box.
-    Raises for infinite bounds, which the marcher cannot step to."""
+    Also a 0-dim bool, True when some valid ray has an infinite bound, which the marcher cannot step to: the caller
+    reads it with its own sizes (one host sync) and raises :data:`INFINITE_BOUNDS` before using the range."""
     t_lo, t_hi = t_min, t_max
     if grid is not None:
         outer = grid.aabbs[-1]
         t_enter, t_exit, hit = ray_aabb_intersect(rays_o, rays_d, outer, near_plane=-math.inf)
         valid = valid & hit
         t_lo, t_hi = torch.maximum(t_min, t_enter), torch.minimum(t_max, t_exit)
-    finite = torch.isfinite(t_hi) & torch.isfinite(t_min)
-    if not (finite | ~valid).all():
-        raise ValueError(
-            "march_rays needs finite bounds: with grid=None every ray with t_max > t_min must have finite t_min and "
-            "t_max (clip to a far plane, or intersect with the scene box via ray_aabb_intersect); with a grid, "
-            "t_min must be finite and rays_d non-zero."
-        )
+    infinite = ~(torch.isfinite(t_hi) & torch.isfinite(t_min)) & valid
     k_hi = lattice.count_below(torch.where(valid, t_hi, 0.0)) + 1  # +1: count_below is within one step
     k_lo = torch.zeros_like(k_hi)
     if grid is not None:
         k_lo = (lattice.count_below(torch.where(valid, t_lo, 0.0)) - 1).clamp(min=0)  # -1: same slack
     k_hi = torch.where(valid, torch.maximum(k_hi, k_lo), k_lo)
-    return k_lo, k_hi
+    return k_lo, k_hi, infinite.any()
 
 
 @torch.no_grad()
@@ -223,7 +225,7 @@ def march_rays(
     lattice, valid = march_lattice(t_min, t_max, delta0, jitter, cone_angle, shell_start, shell_cone_angle)
     if num_rays == 0:
         return _empty(t_min)
-    k_lo, k_hi = _step_range(rays_o, rays_d, t_min, t_max, valid, lattice, grid)
+    k_lo, k_hi, infinite = _step_range(rays_o, rays_d, t_min, t_max, valid, lattice, grid)
 
     factor = coarse_factor(grid, delta0, cone_angle) if grid is not None else None
     if grid is not None:
@@ -236,7 +238,9 @@ def march_rays(
     blocks_per_ray = torch.div(k_hi - k_lo + block - 1, block, rounding_mode="floor")
     block_end = torch.cumsum(blocks_per_ray, dim=0)
     block_first = block_end - blocks_per_ray
-    total_blocks = int(block_end[-1].item())
+    bad, total_blocks = torch.stack([infinite.to(block_end.dtype), block_end[-1]]).tolist()  # one host sync
+    if bad:
+        raise ValueError(INFINITE_BOUNDS)
     blocks_per_chunk = max(1, max_samples_per_chunk // block)
     rays = _Rays(rays_o, rays_d, t_max, lattice)
     out: Tuple[List[Tensor], List[Tensor], List[Tensor]] = ([], [], [])

@@ -16,11 +16,11 @@ import torch
 from benchmarks.host_syncs import HostSyncCounter
 from poro_nerfstudio.rendering.scan import packed_layout
 
-SYNC_BUDGET = 18
+SYNC_BUDGET = 17
 """Host syncs of one training step of the bundled scene past its first 100 steps, without a grid update (measured
-16-17: the marcher's sizes and kept blocks 5, the selection's rounds 6, the scans' layouts 4, the guard 1)."""
-SYNC_BUDGET_WITH_UPDATE = 22
-"""The same with the occupancy grid's update (every ``occ_update_every`` steps; measured 20-21)."""
+15-16: the marcher's sizes and kept blocks 4, the selection's rounds 6, the scans' layouts 4, the guard 1)."""
+SYNC_BUDGET_WITH_UPDATE = 20
+"""The same with the occupancy grid's update (every ``occ_update_every`` steps; measured 18)."""
 
 
 def test_the_counter_counts_this_packages_syncs_and_only_those():
