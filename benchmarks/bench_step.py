@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import functools
 import json
 import os
 import statistics
@@ -25,7 +26,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any, Dict, List
+from typing import Any, Dict, List, Optional
 
 from benchmarks import provenance
 from benchmarks.cli import DEFAULT_RESULTS_DIR, DEFAULT_RUNS_DIR
@@ -47,35 +48,37 @@ def method_config(code: Path):
     return module.poro_nerfacto.config
 
 
+def bundled_trainer(method_config, out_dir: Path, rays_per_batch: Optional[int] = None):
+    """``ns-train poro-nerfacto``'s trainer on the bundled scene, set up on the CPU, writing nothing but its folder
+    under ``out_dir`` (no checkpoints, evaluations or local log); ``rays_per_batch`` None keeps the config's."""
+    config = copy.deepcopy(method_config)
+    config.output_dir, config.timestamp, config.vis = out_dir, "run", "tensorboard"
+    config.machine.device_type = "cpu"
+    config.max_num_iterations, config.steps_per_save = 10**6, 10**9
+    config.steps_per_eval_batch = config.steps_per_eval_image = config.steps_per_eval_all_images = 10**9
+    config.logging.local_writer.enable = False
+    if rays_per_batch is not None:
+        config.pipeline.datamanager.train_num_rays_per_batch = rays_per_batch
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    return trainer
+
+
 def child(code: Path, steps: int, warmup: int, runs_dir: Path) -> Dict[str, Any]:
     """Train the bundled scene in this process and return the step times (s) and the host syncs per step."""
     assert "poro_nerfstudio" not in sys.modules, "imported before the checkout was put first on the path"
     sys.path.insert(0, str(code))  # this checkout's package; benchmarks (already imported) stay this script's
     import torch
-    from nerfstudio.engine.callbacks import TrainingCallbackLocation
 
     from benchmarks.host_syncs import HostSyncCounter
+    from benchmarks.runs import train_iteration
 
     import poro_nerfstudio
 
     assert Path(poro_nerfstudio.__file__).resolve().is_relative_to(code.resolve()), poro_nerfstudio.__file__
     torch.manual_seed(42)
-    config = copy.deepcopy(method_config(code))
-    config.output_dir, config.timestamp, config.vis = runs_dir / "bench_step", "run", "tensorboard"
-    config.machine.device_type = "cpu"
-    config.max_num_iterations, config.steps_per_save = 10**6, 10**9
-    config.steps_per_eval_batch = config.steps_per_eval_image = config.steps_per_eval_all_images = 10**9
-    config.logging.local_writer.enable = False
-    config.pipeline.datamanager.train_num_rays_per_batch = RAYS
-    trainer = config.setup(local_rank=0, world_size=1)
-    trainer.setup()
-
-    def step(s: int) -> None:
-        for callback in trainer.callbacks:
-            callback.run_callback_at_location(s, location=TrainingCallbackLocation.BEFORE_TRAIN_ITERATION)
-        trainer.train_iteration(s)
-        for callback in trainer.callbacks:
-            callback.run_callback_at_location(s, location=TrainingCallbackLocation.AFTER_TRAIN_ITERATION)
+    trainer = bundled_trainer(method_config(code), runs_dir / "bench_step", RAYS)
+    step = functools.partial(train_iteration, trainer)
 
     for s in range(warmup):
         step(s)
@@ -86,11 +89,12 @@ def child(code: Path, steps: int, warmup: int, runs_dir: Path) -> Dict[str, Any]
         times.append(time.perf_counter() - t0)
     syncs = []
     start = warmup + steps
-    for s in range(start, start + config.pipeline.model.occ_update_every):
+    update_every = trainer.config.pipeline.model.occ_update_every
+    for s in range(start, start + update_every):
         with HostSyncCounter() as counter:
             step(s)
         syncs.append({"step": s, "count": counter.count, "sites": dict(counter.sites)})
-    return {"times": times, "syncs": syncs, "rays": RAYS, "update_every": config.pipeline.model.occ_update_every}
+    return {"times": times, "syncs": syncs, "rays": RAYS, "update_every": update_every}
 
 
 def measure(args: argparse.Namespace) -> List[Dict[str, Any]]:

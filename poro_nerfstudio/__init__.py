@@ -74,7 +74,7 @@ _MOVED = {
     "diagnostics": "models.diagnostics", "camera_path": "export.camera_path", "level_set": "export.level_set",
     "mesh_silhouette": "export.mesh_silhouette",
 }  # fmt: skip
-"""The flat modules of versions before the stage subpackages (2026-12-25) -> where they live now. A run's saved
+"""The flat modules of versions before the stage subpackages (CHANGELOG.md) -> where they live now. A run's saved
 ``config.yml`` names its classes by module (``!!python/object:poro_nerfstudio.model_config.PoroNerfactoModelConfig``),
 so those names keep importing (:class:`_MovedModules`); ``poro_nerfstudio.data``, once the dataparsers' module, is now
 the data stage: its two configs are re-exported there."""

@@ -7,7 +7,6 @@ train_step.md`` has the counts side by side with the code before the budget (40-
 
 from __future__ import annotations
 
-import copy
 from pathlib import Path
 
 import pytest
@@ -34,32 +33,19 @@ def test_the_counter_counts_this_packages_syncs_and_only_those():
 
 @pytest.mark.slow
 def test_a_training_step_stays_within_the_sync_budget(tmp_path: Path):
-    from nerfstudio.engine.callbacks import TrainingCallbackLocation
     from nerfstudio.plugins.registry import discover_methods
 
+    from benchmarks.bench_step import bundled_trainer
+    from benchmarks.runs import train_iteration
+
     torch.manual_seed(42)
-    config = copy.deepcopy(discover_methods()[0]["poro-nerfacto"])
-    config.output_dir, config.timestamp, config.vis = tmp_path, "run", "tensorboard"
-    config.machine.device_type = "cpu"
-    config.max_num_iterations, config.steps_per_save = 10**6, 10**9
-    config.steps_per_eval_batch = config.steps_per_eval_image = config.steps_per_eval_all_images = 10**9
-    config.logging.local_writer.enable = False
-    trainer = config.setup(local_rank=0, world_size=1)
-    trainer.setup()
-
-    def step(s: int) -> None:
-        for where in (TrainingCallbackLocation.BEFORE_TRAIN_ITERATION, TrainingCallbackLocation.AFTER_TRAIN_ITERATION):
-            if where is TrainingCallbackLocation.AFTER_TRAIN_ITERATION:
-                trainer.train_iteration(s)
-            for callback in trainer.callbacks:
-                callback.run_callback_at_location(s, location=where)
-
+    trainer = bundled_trainer(discover_methods()[0]["poro-nerfacto"], tmp_path)
     for s in range(120):
-        step(s)
+        train_iteration(trainer, s)
     counts = []
     for s in range(120, 124):  # one of them updates the grid (occ_update_every 4)
         with HostSyncCounter() as syncs:
-            step(s)
+            train_iteration(trainer, s)
         counts.append((syncs.count, dict(syncs.sites)))
     plain = min(c for c, _ in counts)
     worst = max(c for c, _ in counts)
