@@ -41,7 +41,7 @@ from poro_nerfstudio.sampling.geometry import ray_aabb_intersect
 from poro_nerfstudio.sampling.marching import march_rays
 from poro_nerfstudio.sampling.occupancy_grid import OccupancyGrid
 from poro_nerfstudio.sampling.packed_samples import PackedSamples
-from poro_nerfstudio.sampling.sample_selection import select_and_evaluate, select_samples, thin_samples
+from poro_nerfstudio.sampling.sample_selection import select_kept, select_kept_and_evaluate, thin_samples
 from poro_nerfstudio.viewer.preview import ViewerPreview
 
 if TYPE_CHECKING:  # the config imports this module (its _target); the model only reads the config's fields
@@ -283,9 +283,9 @@ class PoroNerfactoModel(ViewerPreview, Model):
         criteria = dict(early_stop_eps=self.config.early_stop_eps, min_weight=self.min_weight)
         args = (samples.positions, samples.ray_indices, samples.num_rays, samples.deltas, self.delta0)
         if not torch.is_grad_enabled():
-            keep, logits, geo_features = select_and_evaluate(self.field.logits_and_features, *args, **criteria)
-            return samples.subset(keep), logits, geo_features, None
-        samples = samples.subset(select_samples(self.field.logits, *args, **criteria))
+            kept, logits, geo_features = select_kept_and_evaluate(self.field.logits_and_features, *args, **criteria)
+            return samples.subset(kept), logits, geo_features, None
+        samples = samples.subset(select_kept(self.field.logits, *args, **criteria))
         logits, geo_features = self.field.logits_and_features(samples.positions)
         return samples, logits, geo_features, None
 
@@ -297,7 +297,7 @@ class PoroNerfactoModel(ViewerPreview, Model):
         ray_indices, num_rays = samples.ray_indices, samples.num_rays
         if weights is None:
             weights, _ = weights_from_logits_packed(logits, ray_indices, num_rays, deltas=samples.deltas,
-                                                    delta0=self.delta0)
+                                                    delta0=self.delta0, layout=samples.layout)
         colours = torch.sigmoid(colour_logits)
         background = self.background(num_rays, logits.device)
         if self.background_color == "last_sample":  # nerfacto's: the last surviving sample's colour, with gradient

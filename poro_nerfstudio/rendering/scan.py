@@ -7,7 +7,9 @@ loses ``eps * total``: in float32 it is off by 7e-3 at 1e5 samples and 5e-2 at 1
 :func:`exclusive_cumsum_packed`).
 
 Contract: :func:`check_packed` validates a packed layout (types and shapes, no device sync); :func:`packed_layout`
-checks that ``ray_indices`` are sorted and in range (one device sync) and returns a :class:`PackedLayout`, whose
+checks that ``ray_indices`` are sorted and in range (one device sync) and returns a :class:`PackedLayout`
+(:func:`layout_from_counts` builds one with no sync of its own, from :func:`layout_stats` that the caller read
+with its own numbers), whose
 :meth:`PackedLayout.exclusive` and :meth:`PackedLayout.reverse_exclusive` scan any ``[total_samples]`` tensor of
 that layout, ray by ray. :func:`compute_dtype` is the dtype rule that the scan, :mod:`poro_nerfstudio.rendering.transmittance`
 and :mod:`poro_nerfstudio.rendering.compositing` share.
@@ -22,7 +24,7 @@ import math
 from typing import Literal, Optional, Tuple
 
 import torch
-from jaxtyping import Float, Int
+from jaxtyping import Bool, Float, Int
 from torch import Tensor
 
 ScanMethod = Literal["segmented", "float64", "float32_global"]
@@ -57,12 +59,55 @@ def check_packed(values: Tensor, ray_indices: Tensor, num_rays: int, name: str =
     return ray_indices.long()
 
 
-def _packed_stats(ray_indices: Tensor, num_rays: int) -> Tuple[Tensor, Tensor, int, int]:
-    """``(starts, counts, longest, nonempty)`` of sorted int64 ``ray_indices``; checks sort and range (one host
-    sync: the counts are scattered on the device, and the four numbers the host needs come back together)."""
+def indices_where(mask: Bool[Tensor, "n"], count: int) -> Int[Tensor, "count"]:
+    """``torch.nonzero(mask)[:, 0]`` when the host already knows ``count = mask.sum()`` (read together with other
+    numbers): no host sync. Each True entry scatters its index to its rank among the True entries; the False ones
+    go to a spare slot past the end, which is dropped. Where it breaks: a wrong ``count`` gives wrong indices
+    (garbage past the true count, or missing ones), unchecked."""
+    slot = torch.where(mask, torch.cumsum(mask, 0) - 1, count)
+    out = torch.empty(count + 1, dtype=torch.int64, device=mask.device)
+    out.scatter_(0, slot, torch.arange(mask.numel(), device=mask.device))
+    return out[:count]
+
+
+def _candidate_shifts(max_total: int) -> range:
+    """The log2 of every piece width :class:`PackedLayout` may pick for at most ``max_total`` samples: its ``cap``
+    is a power of two from ``_MIN_PIECE`` to ``2 total`` (set by ``total / nonempty``, which is at least 1)."""
+    high = max(_MIN_PIECE, 1 << math.ceil(math.log2(max(2.0 * max_total, 1.0))))
+    return range(_MIN_PIECE.bit_length() - 1, high.bit_length())
+
+
+def layout_stats(counts: Int[Tensor, "num_rays"], max_total: int) -> Int[Tensor, "k"]:
+    """What the host needs to build the :class:`PackedLayout` of per-ray ``counts`` summing to at most ``max_total``,
+    as one int64 device vector: ``[longest, nonempty, pieces at each candidate width]``. A caller that reads it
+    with its own numbers (one ``tolist``) builds the layout with :func:`layout_from_counts` and no further sync."""
+    if counts.numel() == 0:
+        return counts.new_zeros(2)
+    shifts = _candidate_shifts(max_total)
+    shift = torch.arange(shifts.start, shifts.stop, device=counts.device, dtype=torch.int64)[:, None]
+    pieces = ((counts[None, :] + ((1 << shift) - 1)) >> shift).sum(1)
+    return torch.cat([torch.stack([counts.max(), (counts > 0).sum()]), pieces])
+
+
+def _decode_stats(values, max_total: int) -> Tuple[int, int, dict]:
+    longest, nonempty = int(values[0]), int(values[1])
+    return longest, nonempty, dict(zip(_candidate_shifts(max_total), (int(v) for v in values[2:])))
+
+
+def layout_from_counts(ray_indices: Tensor, num_rays: int, counts: Tensor, values, max_total: int) -> "PackedLayout":
+    """The layout of sorted int64 ``ray_indices`` whose per-ray ``counts`` the caller has, with ``values`` the host
+    copy of ``layout_stats(counts, max_total)``. Unchecked (no sync): for samples the caller itself kept, in order,
+    from a checked layout (``counts`` must be those of ``ray_indices``)."""
+    return PackedLayout(ray_indices, num_rays, torch.cumsum(counts, 0) - counts, counts,
+                        *_decode_stats(values, max_total))
+
+
+def _packed_stats(ray_indices: Tensor, num_rays: int) -> Tuple[Tensor, Tensor, int, int, dict]:
+    """``(starts, counts, longest, nonempty, pieces)`` of sorted int64 ``ray_indices``; checks sort and range (one
+    host sync: the counts are scattered on the device, and the numbers the host needs come back together)."""
     counts = torch.zeros(num_rays, dtype=torch.int64, device=ray_indices.device)
     if ray_indices.numel() == 0:
-        return counts, counts, 0, 0
+        return counts, counts, 0, 0, {}
     first, last = ray_indices[0], ray_indices[-1]
     if ray_indices.numel() > 1:
         unsorted = (ray_indices[1:] < ray_indices[:-1]).any()
@@ -70,14 +115,15 @@ def _packed_stats(ray_indices: Tensor, num_rays: int) -> Tuple[Tensor, Tensor, i
         unsorted = ray_indices.new_zeros((), dtype=torch.bool)
     # Out-of-range indices would make index_add_ fail before the check could name them: count clamped ones.
     counts.index_add_(0, ray_indices.clamp(0, num_rays - 1), torch.ones_like(ray_indices))
-    stats = torch.stack([unsorted.long(), first, last, counts.max(), (counts > 0).sum()])
-    unsorted_, first_, last_, longest, nonempty = stats.tolist()
+    total = ray_indices.numel()
+    values = torch.cat([torch.stack([unsorted.long(), first, last]), layout_stats(counts, total)]).tolist()
+    unsorted_, first_, last_ = values[:3]
     if unsorted_ or first_ < 0 or last_ >= num_rays:
         raise ValueError(
             "ray_indices must be sorted (non-decreasing, as nerfacc packs them) and lie in "
             f"[0, num_rays={num_rays}); got first {first_}, last {last_}, sorted: {not unsorted_}; sort the samples by ray"
         )
-    return torch.cumsum(counts, 0) - counts, counts, longest, nonempty
+    return (torch.cumsum(counts, 0) - counts, counts, *_decode_stats(values[3:], total))
 
 
 def packed_layout(ray_indices: Tensor, num_rays: int) -> "PackedLayout":
@@ -104,7 +150,8 @@ class PackedLayout:
     """
 
     def __init__(
-        self, ray_indices: Tensor, num_rays: int, starts: Tensor, counts: Tensor, longest: int, nonempty: int
+        self, ray_indices: Tensor, num_rays: int, starts: Tensor, counts: Tensor, longest: int, nonempty: int,
+        pieces_at: Optional[dict] = None,
     ):
         self.num_rays, self.starts, self.counts, self.ray_indices = num_rays, starts, counts, ray_indices
         self.total = ray_indices.numel()
@@ -128,7 +175,9 @@ class PackedLayout:
             self.shift = cap.bit_length() - 1
             pieces = (counts + (cap - 1)) >> self.shift
             self.first_piece = torch.cumsum(pieces, 0) - pieces
-            self.num_pieces = int(pieces.sum())
+            # The pieces' count came back with the caller's read (pieces_at: log2 width -> count); else one sync.
+            known = (pieces_at or {}).get(self.shift)
+            self.num_pieces = int(pieces.sum()) if known is None else known
             piece = (arange - starts.index_select(0, ray_indices)).bitwise_right_shift_(self.shift)
             offset = self.first_piece * (self.width + 2) - starts + 1
             self.write = offset.index_select(0, ray_indices).add_(arange).add_(piece.mul_(2))

@@ -266,6 +266,7 @@ def weights_from_logits_packed(
     num_rays: int,
     deltas: Optional[Float[Tensor, "total_samples"]] = None,
     delta0: float = 1.0,
+    layout: Optional[PackedLayout] = None,
 ) -> Tuple[Float[Tensor, "total_samples"], Float[Tensor, "total_samples"]]:
     r"""Compositing weights and (exclusive) transmittance of packed samples, in log space.
 
@@ -275,13 +276,22 @@ def weights_from_logits_packed(
     Example: ``logits = [0, 0, 0]``, ``ray_indices = [0, 0, 2]``, ``num_rays = 3`` gives ``w = [0.5, 0.25, 0.5]``,
     ``T = [1, 0.5, 1]``; ray 1 has no samples (accumulation 0).
 
-    Where it breaks: as :func:`weights_from_logits`; ``ray_indices`` must be sorted (checked, one device sync).
+    ``layout``: the scan layout of ``ray_indices`` when the caller already has it (the sample selection builds the
+    kept samples' layout from numbers it reads anyway: :func:`~poro_nerfstudio.rendering.scan.layout_from_counts`);
+    None builds and checks it here.
+
+    Where it breaks: as :func:`weights_from_logits`; ``ray_indices`` must be sorted (checked, one device sync, unless
+    ``layout`` is given: then it must be that of ``ray_indices``, checked only by its size).
     """
     if not isinstance(logits, Tensor):
         raise TypeError(f"logits must be a Tensor, got {type(logits).__name__}")
     ray_indices = check_packed(logits, ray_indices, num_rays, "logits")
     a, ratio = _prepare(logits, deltas, delta0)
-    layout = packed_layout(ray_indices, num_rays)
+    if layout is None:
+        layout = packed_layout(ray_indices, num_rays)
+    elif layout.total != ray_indices.numel() or layout.num_rays != num_rays:
+        raise ValueError(f"layout is for {layout.total} samples of {layout.num_rays} rays, not "
+                         f"{ray_indices.numel()} of {num_rays}: pass the layout of these ray_indices, or None")
     weights, transmittance = _LogSpaceWeights.apply(a, ratio, layout)
     return weights.to(logits.dtype), transmittance.to(logits.dtype)
 

@@ -6,10 +6,15 @@ returns a :class:`PackedSamples`, so that the per-sample tensors stay aligned (o
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import TYPE_CHECKING, Optional, Union
 
 import torch
 from torch import Tensor
+
+from poro_nerfstudio.rendering.scan import PackedLayout
+
+if TYPE_CHECKING:
+    from poro_nerfstudio.sampling.sample_selection import Kept
 
 
 class PackedSamples:
@@ -27,6 +32,8 @@ class PackedSamples:
         self.t_mids = (t_starts + t_ends) / 2 if t_mids is None else t_mids
         self.marched_ray_indices = ray_indices if marched_ray_indices is None else marched_ray_indices
         self._positions: Optional[Tensor] = None
+        self.layout: Optional[PackedLayout] = None
+        """The scan layout of ``ray_indices`` when a selection built it (``subset`` of a :class:`Kept`), else None."""
 
     @property
     def positions(self) -> Tensor:
@@ -44,14 +51,17 @@ class PackedSamples:
     def num_marched(self) -> int:
         return self.marched_ray_indices.shape[0]
 
-    def subset(self, keep: Optional[Tensor]) -> "PackedSamples":
-        """The samples where ``keep`` (a bool mask) is True; all of them for None. The mask becomes indices once
-        (one host sync), then every per-sample tensor is gathered with them (a mask per tensor would sync each)."""
+    def subset(self, keep: Union[None, Tensor, "Kept"]) -> "PackedSamples":
+        """The samples where ``keep`` (a bool mask) is True; all of them for None; those of a
+        :class:`~poro_nerfstudio.sampling.sample_selection.Kept` (its indices and layout: no host sync). A mask
+        becomes indices once (one host sync), then every per-sample tensor is gathered with them (a mask per tensor
+        would sync each)."""
         if keep is None:
             return self
-        index = torch.nonzero(keep)[:, 0]
+        index = torch.nonzero(keep)[:, 0] if isinstance(keep, Tensor) else keep.indices
         out = PackedSamples.__new__(PackedSamples)
         out.rays_o, out.rays_d, out.marched_ray_indices = self.rays_o, self.rays_d, self.marched_ray_indices
+        out.layout = None if isinstance(keep, Tensor) else keep.layout
         for name in ("ray_indices", "t_starts", "t_ends", "deltas", "t_mids"):
             setattr(out, name, getattr(self, name).index_select(0, index))
         out._positions = None if self._positions is None else self._positions.index_select(0, index)

@@ -37,12 +37,13 @@ rounds, at a little more cost than one pass). ``w_min > 0`` drops samples that m
 from __future__ import annotations
 
 import math
-from typing import Callable, Optional
+from typing import Callable, NamedTuple, Optional
 
 import torch
 from jaxtyping import Bool, Float, Int
 from torch import Tensor
 
+from poro_nerfstudio.rendering.scan import PackedLayout, indices_where, layout_from_counts, layout_stats
 from poro_nerfstudio.rendering.transmittance import tau_from_logits, weights_from_logits_packed
 
 FIRST_ROUND = 8
@@ -52,6 +53,15 @@ that keeps 12 evaluates 24 (rounds of 8 and 16) instead of 32. Chosen on horns' 
 LogitsFn = Callable[[Float[Tensor, "n 3"]], Float[Tensor, "n"]]
 FieldFn = Callable[[Float[Tensor, "n 3"]], tuple[Float[Tensor, "n"], Float[Tensor, "n f"]]]
 Thinned = tuple[Int[Tensor, "m"], Float[Tensor, "m"], Float[Tensor, "m"], Float[Tensor, "m"]]
+
+
+class Kept(NamedTuple):
+    """The kept samples: their sorted indices into the marched ones, their mask, and the scan layout of their ray
+    indices (built from the numbers the selection reads anyway, so the renderer's weights need no sync of their own)."""
+
+    indices: Int[Tensor, "kept"]
+    mask: Bool[Tensor, "total_samples"]
+    layout: PackedLayout
 
 
 @torch.no_grad()
@@ -127,8 +137,9 @@ def reference_thin_samples(ray_indices, t_starts, t_ends, num_rays: int, budget:
     return torch.tensor(reps, dtype=torch.int64), f64(deltas), f64(starts), f64(ends)
 
 
-def _final_mask(logits, ray_indices, num_rays, deltas, delta0, early_stop_eps, min_weight) -> Tensor:
-    weights, transmittance = weights_from_logits_packed(logits, ray_indices, num_rays, deltas=deltas, delta0=delta0)
+def _final_mask(logits, ray_indices, num_rays, deltas, delta0, early_stop_eps, min_weight, layout=None) -> Tensor:
+    weights, transmittance = weights_from_logits_packed(logits, ray_indices, num_rays, deltas=deltas, delta0=delta0,
+                                                        layout=layout)
     keep = transmittance >= early_stop_eps
     if min_weight > 0:
         keep &= weights >= min_weight
@@ -161,11 +172,23 @@ def select_samples(
     """
     if positions.shape[0] == 0 or (early_stop_eps <= 0 and min_weight <= 0):
         return None
+    kept = select_kept(logits_fn, positions, ray_indices, num_rays, deltas, delta0, early_stop_eps, min_weight,
+                       first_round)
+    return None if kept is None else kept.mask
+
+
+@torch.no_grad()
+def select_kept(logits_fn: LogitsFn, positions, ray_indices, num_rays, deltas, delta0, early_stop_eps=1e-4,
+                min_weight=0.0, first_round=FIRST_ROUND) -> Optional[Kept]:
+    """:func:`select_samples` (same arguments), returning the kept samples as a :class:`Kept` (what training uses:
+    ``PackedSamples.subset`` takes it with no sync), or None to keep all."""
+    if positions.shape[0] == 0 or (early_stop_eps <= 0 and min_weight <= 0):
+        return None
     fn = lambda x: (logits_fn(x), None)  # noqa: E731
-    keep, _, _ = _select_in_rounds(
+    kept, _, _ = _select_in_rounds(
         fn, positions, ray_indices, num_rays, deltas, delta0, early_stop_eps, min_weight, first_round
     )
-    return keep
+    return kept
 
 
 @torch.no_grad()
@@ -188,15 +211,26 @@ def select_and_evaluate(
         ``(keep, logits, features)``: the mask over all samples (every sample kept when there is no criterion) and the
         outputs of the kept ones, in packed order (``logits[i]`` belongs to ``positions[keep][i]``).
     """
-    total = positions.shape[0]
-    if total == 0 or (early_stop_eps <= 0 and min_weight <= 0):
-        logits, features = field_fn(positions)
-        return torch.ones(total, dtype=torch.bool, device=positions.device), logits.reshape(-1), features
-    keep, logits, features = _select_in_rounds(
+    kept, logits, features = select_kept_and_evaluate(
         field_fn, positions, ray_indices, num_rays, deltas, delta0, early_stop_eps, min_weight, first_round
     )
-    kept = torch.nonzero(keep)[:, 0]
-    return keep, logits.index_select(0, kept), features.index_select(0, kept)
+    if kept is None:
+        return torch.ones(positions.shape[0], dtype=torch.bool, device=positions.device), logits, features
+    return kept.mask, logits, features
+
+
+@torch.no_grad()
+def select_kept_and_evaluate(field_fn: FieldFn, positions, ray_indices, num_rays, deltas, delta0, early_stop_eps=1e-4,
+                             min_weight=0.0, first_round=FIRST_ROUND):
+    """:func:`select_and_evaluate` (same arguments and outputs) with the kept samples as a :class:`Kept`, or None
+    when every sample is kept (no criterion, or no samples)."""
+    if positions.shape[0] == 0 or (early_stop_eps <= 0 and min_weight <= 0):
+        logits, features = field_fn(positions)
+        return None, logits.reshape(-1), features
+    kept, logits, features = _select_in_rounds(
+        field_fn, positions, ray_indices, num_rays, deltas, delta0, early_stop_eps, min_weight, first_round
+    )
+    return kept, logits.index_select(0, kept.indices), features.index_select(0, kept.indices)
 
 
 @torch.no_grad()
@@ -241,24 +275,39 @@ def select_for_shading(
 
 def _select_in_rounds(fn, positions, ray_indices, num_rays, deltas, delta0, early_stop_eps, min_weight, first_round):
     """The rounds of the module docstring. ``fn`` maps positions to ``(logits, features or None)``; returns the
-    mask, every sample's logit (meaningful where evaluated) and, when ``fn`` gives features, every sample's
-    features (likewise)."""
+    :class:`Kept`, every sample's logit (meaningful where evaluated) and, when ``fn`` gives features, every sample's
+    features (likewise).
+
+    Host syncs (each stops a GPU): one read per round (how many samples it evaluates, with the first round the
+    longest ray, and the layout numbers of the evaluated prefix so far), none for a round that the longest ray shows
+    would be empty, and one for the kept samples (their count and layout). Every other size is then known."""
     total = positions.shape[0]
-    counts = torch.bincount(ray_indices, minlength=num_rays)
-    rank = torch.arange(total, device=positions.device) - (torch.cumsum(counts, 0) - counts).index_select(0, ray_indices)
+    device = positions.device
+    ray_indices = ray_indices.long()
+    # index_add_, not bincount: bincount sizes its output from the input's max (a sync on CUDA).
+    counts = torch.zeros(num_rays, dtype=torch.int64, device=device).index_add_(0, ray_indices, torch.ones_like(ray_indices))
+    rank = torch.arange(total, device=device) - (torch.cumsum(counts, 0) - counts).index_select(0, ray_indices)
     eps = max(early_stop_eps, min_weight)  # below T = min_weight, w < min_weight too (module docstring)
     stop_tau = -math.log(eps) if eps > 0 else math.inf
-    logits = torch.empty(total, dtype=positions.dtype, device=positions.device)
+    logits = torch.empty(total, dtype=positions.dtype, device=device)
     features: Optional[Tensor] = None
-    evaluated = torch.zeros(total, dtype=torch.bool, device=positions.device)
+    evaluated = torch.zeros(total, dtype=torch.bool, device=device)
     # tau_from_logits returns float32 for half inputs: sum in that (or a wider) type.
-    tau_sum = torch.zeros(num_rays, dtype=torch.promote_types(positions.dtype, torch.float32), device=positions.device)
+    tau_sum = torch.zeros(num_rays, dtype=torch.promote_types(positions.dtype, torch.float32), device=device)
     alive = counts > 0
-    lo, size = 0, first_round
-    while True:
-        chosen = torch.nonzero((rank >= lo) & (rank < lo + size) & alive.index_select(0, ray_indices))[:, 0]
-        if chosen.numel() == 0:
+    done = torch.zeros_like(counts)  # each ray's evaluated prefix
+    lo, size, longest, num_evaluated = 0, first_round, None, 0
+    while longest is None or lo < longest:
+        window = (rank >= lo) & (rank < lo + size) & alive.index_select(0, ray_indices)
+        done_next = done + torch.where(alive, (counts - lo).clamp(0, size), 0)
+        head = [window.sum()] + ([counts.max()] if longest is None else [])
+        values = torch.cat([torch.stack(head), layout_stats(done_next, total)]).tolist()
+        num_chosen, stats = values[0], values[len(head):]
+        if longest is None:
+            longest = values[1]
+        if num_chosen == 0:
             break
+        chosen = indices_where(window, num_chosen)
         a, f = fn(positions.index_select(0, chosen))
         a = a.reshape(-1).to(logits.dtype)
         logits[chosen] = a
@@ -268,17 +317,24 @@ def _select_in_rounds(fn, positions, ray_indices, num_rays, deltas, delta0, earl
             features[chosen] = f
         evaluated[chosen] = True
         tau_sum.index_add_(0, ray_indices.index_select(0, chosen), tau_from_logits(a, deltas.index_select(0, chosen), delta0))
+        done, num_evaluated = done_next, num_evaluated + num_chosen
         lo += size
         size *= 2
         alive &= (tau_sum < stop_tau) & (counts > lo)
-    # The evaluated samples are a prefix of each ray, so their transmittance is exact on the subset.
-    idx = torch.nonzero(evaluated)[:, 0]
-    keep = torch.zeros(total, dtype=torch.bool, device=positions.device)
-    keep[idx] = _final_mask(
-        logits.index_select(0, idx), ray_indices.index_select(0, idx), num_rays, deltas.index_select(0, idx), delta0,
-        early_stop_eps, min_weight,
-    )
-    return keep, logits, features
+    # The evaluated samples are a prefix of each ray, so their transmittance is exact on the subset; `stats` are
+    # those of `done` (the last read's, or an empty round's, which evaluated nothing).
+    idx = indices_where(evaluated, num_evaluated)
+    idx_rays = ray_indices.index_select(0, idx)
+    layout = layout_from_counts(idx_rays, num_rays, done, stats, total)
+    final = _final_mask(logits.index_select(0, idx), idx_rays, num_rays, deltas.index_select(0, idx), delta0,
+                        early_stop_eps, min_weight, layout)
+    kept_counts = torch.zeros_like(counts).index_add_(0, idx_rays, final.long())
+    values = torch.cat([final.sum()[None], layout_stats(kept_counts, total)]).tolist()
+    kept = idx.index_select(0, indices_where(final, values[0]))
+    keep = torch.zeros(total, dtype=torch.bool, device=device)
+    keep[kept] = True
+    kept_layout = layout_from_counts(ray_indices.index_select(0, kept), num_rays, kept_counts, values[1:], total)
+    return Kept(kept, keep, kept_layout), logits, features
 
 
 @torch.no_grad()

@@ -2,7 +2,7 @@
 
 :class:`benchmarks.host_syncs.HostSyncCounter` counts, on the CPU, the calls of this package's code that would stop
 the host on CUDA (``.item()``, ``bool(t)``, ``nonzero``, boolean-mask indexing, ...). ``benchmarks/results/
-train_step.md`` has the counts side by side with the code before the budget (40-45 per step).
+train_step.md`` has the counts side by side with the code before the budget (40-45 per step), then 15-16, then 10.
 """
 
 from __future__ import annotations
@@ -15,11 +15,12 @@ import torch
 from benchmarks.host_syncs import HostSyncCounter
 from poro_nerfstudio.rendering.scan import packed_layout
 
-SYNC_BUDGET = 17
+SYNC_BUDGET = 10
 """Host syncs of one training step of the bundled scene past its first 100 steps, without a grid update (measured
-15-16: the marcher's sizes and kept blocks 4, the selection's rounds 6, the scans' layouts 4, the guard 1)."""
-SYNC_BUDGET_WITH_UPDATE = 20
-"""The same with the occupancy grid's update (every ``occ_update_every`` steps; measured 18)."""
+10: the marcher's bounds and sizes 3, the selection's rounds 5 (each reads its size and its layout numbers together),
+the kept samples' count and layout 1, the guard 1)."""
+SYNC_BUDGET_WITH_UPDATE = 12
+"""The same with the occupancy grid's update (every ``occ_update_every`` steps; measured 12)."""
 
 
 def test_the_counter_counts_this_packages_syncs_and_only_those():

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 from tests.rendering.ray_batches import random_packed
 
@@ -70,3 +71,51 @@ def test_segmented_scan_independent_of_neighbouring_rays():
     # The float64 global scan does depend on them: inf - inf = nan for every later ray.
     combined = exclusive_cumsum_packed(torch.cat([torch.full((3,), math.inf), values]), torch.cat([torch.zeros(3, dtype=torch.long), ray_indices + 1]), 3, method="float64")
     assert torch.isnan(combined[3:]).any()
+
+
+def _same_layout(a, b):
+    assert (a.width, a.num_pieces, a.shift) == (b.width, b.num_pieces, b.shift)
+    assert torch.equal(a.write, b.write) and torch.equal(a.first_piece, b.first_piece)
+    assert (a.child is None) == (b.child is None)
+
+
+@pytest.mark.parametrize("counts", [[3, 0, 5, 1], [0, 1, 300, 2, 0, 7, 0, 4], [0, 0, 9], [40] * 8 + [2000]])
+def test_a_layout_built_from_read_stats_is_the_checked_one(counts):
+    """layout_from_counts (what the sample selection uses, with layout_stats read among its own numbers) must build
+    the layout packed_layout builds and checks, skewed rays (pieces, a child layout) included."""
+    from poro_nerfstudio.rendering.scan import layout_from_counts, layout_stats, packed_layout
+
+    _, ray_indices = random_packed(counts, 0)
+    counts_t = torch.tensor(counts)
+    for max_total in (ray_indices.numel(), 4 * ray_indices.numel() + 3):  # the caller's bound may be loose
+        values = layout_stats(counts_t, max_total).tolist()
+        _same_layout(layout_from_counts(ray_indices, len(counts), counts_t, values, max_total),
+                     packed_layout(ray_indices, len(counts)))
+
+
+def test_a_skewed_layout_costs_one_host_sync():
+    """The pieces' count of a skewed layout comes back with the sort and range checks (it used to be a second read,
+    ``int(pieces.sum())``)."""
+    from benchmarks.host_syncs import HostSyncCounter
+    from poro_nerfstudio.rendering.scan import packed_layout
+
+    _, ray_indices = random_packed([40] * 8 + [2000], 0)
+    with HostSyncCounter() as syncs:
+        layout = packed_layout(ray_indices, 9)
+    assert layout.child is not None, "the case must be skewed"
+    assert syncs.count == 1, syncs.sites
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_indices_where_is_nonzero_without_a_sync(seed):
+    from benchmarks.host_syncs import HostSyncCounter
+    from poro_nerfstudio.rendering.scan import indices_where
+
+    g = torch.Generator().manual_seed(seed)
+    for n, p in ((0, 0.5), (1, 1.0), (1000, 0.0), (1000, 0.3), (1000, 1.0)):
+        mask = torch.rand(n, generator=g) < p
+        count = int(mask.sum())
+        with HostSyncCounter() as syncs:
+            got = indices_where(mask, count)
+        assert syncs.count == 0, syncs.sites
+        assert torch.equal(got, torch.nonzero(mask)[:, 0])

@@ -569,3 +569,14 @@ def test_module_import_is_light():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False" and out.stderr == ""
+
+
+def test_a_given_layout_must_be_that_of_the_samples():
+    """weights_from_logits_packed(layout=...) skips building the layout; one of another size is refused, not used."""
+    from poro_nerfstudio.rendering.scan import packed_layout
+
+    logits, ray_indices = random_packed([3, 0, 5], 0)
+    weights, _ = weights_from_logits_packed(logits, ray_indices, 3, layout=packed_layout(ray_indices, 3))
+    assert torch.equal(weights, weights_from_logits_packed(logits, ray_indices, 3)[0])
+    with pytest.raises(ValueError, match="layout is for 7 samples"):
+        weights_from_logits_packed(logits, ray_indices, 3, layout=packed_layout(ray_indices[1:], 3))

@@ -231,3 +231,30 @@ def test_select_for_shading_matches_its_loop_and_keeps_each_rays_accumulation(se
     torch.testing.assert_close(shaded, alive, rtol=1e-5, atol=1e-6)
     if min_weight > 0:
         assert keep.sum() < (t_all >= 1e-4).sum()  # some samples are dropped, so the rescaling is exercised
+
+
+@pytest.mark.parametrize("seed", range(3))
+@pytest.mark.parametrize("max_len", [5, 300])
+def test_kept_indices_and_layout_are_those_of_the_mask(seed, max_len):
+    """select_kept's indices are the mask's, and its layout (built from numbers read with the rounds') is the one the
+    renderer would build and check from the kept ray indices; the rounds read once each, and not at all for a round
+    that the longest ray shows would be empty (max_len 5: one round of 8 covers every ray)."""
+    from benchmarks.host_syncs import HostSyncCounter
+    from poro_nerfstudio.rendering.scan import packed_layout
+    from poro_nerfstudio.sampling.sample_selection import select_kept
+
+    positions, ray_indices, num_rays, deltas = packed_rays(seed, max_len=max_len)
+    fn, _ = field(3.0, seed)
+    with HostSyncCounter() as syncs:
+        kept = select_kept(fn, positions, ray_indices, num_rays, deltas, 0.01, 1e-4, 1e-3)
+    rounds = syncs.count - 1  # one read for the kept samples
+    assert torch.equal(kept.mask, select_samples(fn, positions, ray_indices, num_rays, deltas, 0.01, 1e-4, 1e-3))
+    assert torch.equal(kept.indices, torch.nonzero(kept.mask)[:, 0])
+    ref = packed_layout(ray_indices[kept.indices], num_rays)
+    assert (kept.layout.width, kept.layout.num_pieces, kept.layout.shift) == (ref.width, ref.num_pieces, ref.shift)
+    assert torch.equal(kept.layout.write, ref.write)
+    longest = max(1, int(torch.bincount(ray_indices).max()))
+    most = 1 + max(0, (longest + 7) // 8).bit_length()  # rounds of 8, 16, 32, ... cover 8 (2^r - 1)
+    assert 1 <= rounds <= most, syncs.sites
+    if max_len == 5:
+        assert rounds == 1, syncs.sites
