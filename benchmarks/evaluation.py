@@ -36,12 +36,17 @@ def sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def load_ground_truth(filename: Path) -> Tuple[torch.Tensor, Optional[torch.Tensor]]:
+def load_ground_truth(filename: Path, size: Optional[Tuple[int, int]] = None
+                      ) -> Tuple[torch.Tensor, Optional[torch.Tensor]]:  # fmt: skip
     """The RGBA PNG ``filename`` as (rgb composited on white [H, W, 3], alpha [H, W]), floats in [0, 1]; an image
-    without alpha (a real capture) as (rgb, None): it has no silhouette to score."""
+    without alpha (a real capture) as (rgb, None): it has no silhouette to score. ``size`` ``(width, height)``: first
+    resized as nerfstudio's dataset resizes it for a camera of that size (Pillow's bilinear filter: a training view of
+    a run that trains on downscaled images, ``--pipeline.datamanager.train-max-side``)."""
     from PIL import Image
 
     image = Image.open(filename)
+    if size is not None and image.size != tuple(size):
+        image = image.resize(tuple(size), resample=Image.Resampling.BILINEAR)
     rgba = torch.from_numpy(np.asarray(image.convert("RGBA"), dtype=np.float32) / 255.0)
     if "A" not in image.getbands():  # a real capture: no silhouette
         return rgba[..., :3], None
@@ -84,8 +89,8 @@ def evaluate(model: Any, dataset: Any, views: Sequence[int]) -> Dict[str, Any]:
     per_view: List[Dict[str, float]] = []
     seconds = []
     for i in views:
-        gt_rgb, alpha = load_ground_truth(dataset.image_filenames[i])
         camera = dataset.cameras[i : i + 1].to(device)
+        gt_rgb, alpha = load_ground_truth(dataset.image_filenames[i], (int(camera.width), int(camera.height)))
         sync(device)
         t0 = time.perf_counter()
         outputs = model.get_outputs_for_camera(camera)

@@ -20,7 +20,7 @@ CSV_FIELDS = (
     "n_eval_views", "eval_views", "per_view_psnr", "render_s_per_view", "train_rays_per_s", "rays_per_batch",
     "samples_per_ray", "marched_samples_per_ray", "proposal_samples_per_ray", "silhouette_error", "floater_mass",
     "weight_entropy", "train_loss", "train_psnr", "device", "resumes", "commit", "notes", "useful_samples_per_ray",
-    "train_loss_jitter",
+    "train_loss_jitter", "fit_psnr", "n_fit_views",
 )  # fmt: skip
 """The columns of a row: one run evaluated at one point (written by :func:`benchmarks.runs.run`)."""
 

@@ -66,6 +66,9 @@ from benchmarks.methods import (
 from benchmarks.provenance import current_commit
 from benchmarks.scenes import PROTOCOL_VIEWS, protocol_scene, select_views
 
+FIT_VIEWS = 3
+"""Training views rendered from their own poses at each point (evenly spaced): the fit check beside test PSNR. A
+scene that fits its training views poorly has a capacity or placement problem before any generalisation one."""
 STATE_KEYS = frozenset({"run_id", "fingerprint", "model_settings", "steps_done", "train_time_s", "rows",
                         "checkpoint", "resumes", "status", "skipped_points"})  # fmt: skip
 """The keys of a run's ``state.json``; each of its ``rows`` has the keys of :data:`CSV_FIELDS`."""
@@ -362,6 +365,7 @@ class _Session:
     state: Dict[str, Any]
     trainer: Any
     views: List[int]
+    fit_views: List[int]
 
     @classmethod
     def start(cls, spec: RunSpec, config: Any, run_dir: Path, state: Dict[str, Any]) -> "_Session":
@@ -385,7 +389,8 @@ class _Session:
             log(f"{spec.run_id}: resumed at step {state['steps_done']}, {state['train_time_s']:.1f} s of training.")
         state["status"] = "resumed" if resumed else "trained"
         views = select_views(spec.eval_views, len(trainer.pipeline.datamanager.eval_dataset))
-        return cls(spec=spec, config=config, state=state, trainer=trainer, views=views)
+        fit_views = select_views(FIT_VIEWS, len(trainer.pipeline.datamanager.train_dataset))
+        return cls(spec=spec, config=config, state=state, trainer=trainer, views=views, fit_views=fit_views)
 
     def train_and_evaluate(self, point: float) -> Dict[str, Any]:
         """Train to ``point`` (on the clock), evaluate (off it), and return the point's row."""
@@ -404,6 +409,9 @@ class _Session:
                 train_psnrs.append(float(metrics_dict["psnr"].detach()))
         pipeline.eval()
         metrics = evaluate(pipeline.model, pipeline.datamanager.eval_dataset, self.views)
+        if self.spec.method not in NERFACTO_METHODS:  # the fit check: training views from their own poses
+            fit = evaluate(pipeline.model, pipeline.datamanager.train_dataset, self.fit_views)
+            metrics.update(fit_psnr=fit["psnr"], n_fit_views=fit["n_eval_views"])
         pipeline.train()
         if self.spec.method in NERFACTO_METHODS:
             metrics.update(samples_per_ray_from_config(self.config.pipeline.model))

@@ -144,8 +144,9 @@ def scene_sections(rows: Sequence[Dict[str, Any]]) -> str:
         text.append("\nQuality at each method's last point:\n")
         last = {m: groups[(scene, m)][-1] for m in methods}
         text.append(markdown_table(
-            ["method", "train s", "step", "PSNR", "SSIM", "silhouette err", "floater mass", "weight entropy", "views"],
-            [[m, fmt(r["train_time_s"], 0), int(r["step"]), fmt(r["psnr"]), fmt(r["ssim"], 3),
+            ["method", "train s", "step", "PSNR", "SSIM", "train-view PSNR", "silhouette err", "floater mass",
+             "weight entropy", "views"],
+            [[m, fmt(r["train_time_s"], 0), int(r["step"]), fmt(r["psnr"]), fmt(r["ssim"], 3), fmt(r.get("fit_psnr")),
               fmt(r["silhouette_error"], 4), fmt(r["floater_mass"], 4), fmt(r["weight_entropy"], 2),
               f"{int(r['n_eval_views'])}: {r['eval_views']}"] for m, r in last.items()],
         ))  # fmt: skip

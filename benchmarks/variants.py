@@ -34,6 +34,9 @@ for the study. ``activation_bf16``: the same variants under CPU bfloat16 autocas
 beside it as an anchor (``mle_mse_mult`` 100 and 1000), and MSE for the first 1,000 steps then MLE
 (``mle_start_step``); weight entropy in the quality table (docs/mle_schedule.md).
 
+``train_size`` (issue #35), at equal training time on dtu_scan65_full (1600x1200 photos): the training images'
+longer side, 800 (the default ``train_max_side``) against 400, scored on full-size test views.
+
 ``widths``, at equal training time on lego_200 and mic_200 to 600 s: the field study's best change (MLP widths 32)
 against 64, both pinned by overrides so that the study does not change meaning when a default does.
 
@@ -230,6 +233,19 @@ STUDIES: Dict[str, Study] = {
         "training time: more steps (a grid update every 8 steps instead of 4), a coarser finest hash resolution "
         "(less capacity to paint single views), nerfacto's distortion loss (fewer floaters), a larger hash table, or a "
         "wider cone angle (steps that grow faster with distance: fewer samples per ray)?",
+    ),
+    "train_size": Study(
+        variants=(
+            ("longer side 800 (default)", ()),
+            ("longer side 400", (("pipeline.datamanager.train_max_side", 400),)),
+        ),
+        scenes=("dtu_scan65_full",),
+        points="300,600",
+        unit="s",
+        rays_per_batch=None,
+        eval_views=3,  # full-size views: the upsampled render of an 800x600 run takes ~15-20 s each
+        question="A capture as a user brings it (1600x1200 photos): at which training resolution does a fixed "
+        "training time give the best PSNR on the full-size test images?",
     ),
     "field": Study(
         variants=FIELD_VARIANTS,

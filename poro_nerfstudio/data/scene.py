@@ -33,6 +33,9 @@ SURROUND_SPREAD = 0.1
 """An :func:`axis_spread` at least this (the axes' rms angle to the principal viewing direction about 18 degrees or
 more) marks a capture that goes around its subject (an orbit, a DTU sphere cap), as opposed to a forward-facing one.
 horns: 0.017; dtu_scan65: 0.31."""
+SCENE_FOCAL_KEY = "poro_train_focal"
+"""Dataset metadata key (a float): the training cameras' median focal length ``fx`` in pixels, at the resolution they
+train at; the model renders finer cameras at that density (:mod:`poro_nerfstudio.models.training_resolution`)."""
 MIN_FRONT_FRACTION = 0.9
 """:func:`focus_region` trusts the focus point when at least this fraction of cameras look towards it."""
 MIN_AXIS_SPREAD = 3e-3
@@ -94,7 +97,8 @@ def describe_scene(cameras: Cameras, aabb: Float[Tensor, "2 3"]) -> Dict[str, An
     - :data:`SCENE_REGION_KEY`: the focus cube, :func:`focus_region`; absent when there is no trusted focus point
       or the cameras are not all pinhole (the cube reads pinhole fields of view): the model then keeps ``aabb``;
     - :data:`SCENE_NEAR_KEY`: :func:`focus_near_plane` of that cube, or 0 without one;
-    - :data:`SCENE_SPREAD_KEY`: :func:`axis_spread` of the cameras' optical axes.
+    - :data:`SCENE_SPREAD_KEY`: :func:`axis_spread` of the cameras' optical axes;
+    - :data:`SCENE_FOCAL_KEY`: the cameras' median ``fx``.
 
     Each camera's larger half-field-of-view tangent is ``max(cx, W - cx) / fx`` or ``max(cy, H - cy) / fy``.
     """
@@ -109,6 +113,7 @@ def describe_scene(cameras: Cameras, aabb: Float[Tensor, "2 3"]) -> Dict[str, An
         SCENE_BOUNDED_KEY: cameras_outside_box(camera_to_worlds[:, :3, 3], aabb),
         SCENE_NEAR_KEY: 0.0 if region is None else focus_near_plane(camera_to_worlds, region),
         SCENE_SPREAD_KEY: axis_spread(-camera_to_worlds[:, :3, 2]),  # OpenGL cameras look along -z
+        SCENE_FOCAL_KEY: float(cameras.fx.reshape(-1).median()),
     }
     if region is not None:
         metadata[SCENE_REGION_KEY] = region

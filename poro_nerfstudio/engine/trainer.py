@@ -20,6 +20,8 @@
   It is hooked into nerfstudio's own ``train_iteration``, not a copy of it, so ``--log-gradients`` works as there.
   With a grad scaler (``--mixed-precision``), which skips such steps by itself, each skipped step is reported with
   the tensor, and ``--max-skipped-steps`` (10) in a row stop training the same way.
+- **A time budget.** ``--max-train-minutes`` (18) stops training at that wall-clock time if the run's length has not
+  been reached, and the end is estimated after 100 steps (:mod:`poro_nerfstudio.engine.time_budget`).
 - **Background and data agree.** ``--pipeline.model.background-color black`` on images composited on white is an
   error at setup, before the first step (:func:`poro_nerfstudio.data.checks.check_background_matches_images`).
 """
@@ -41,6 +43,7 @@ from nerfstudio.utils.rich_utils import CONSOLE
 
 from poro_nerfstudio.engine.checkpoints import checkpoint_to_load, report_missing, rng_state, set_rng_state, write_checkpoint
 from poro_nerfstudio.data.checks import check_background_matches_images
+from poro_nerfstudio.engine.time_budget import TimeBudget
 
 
 def dataparser_subcommand(dataparser_config) -> str:
@@ -96,6 +99,10 @@ class PoroTrainerConfig(TrainerConfig):
     None: exactly ``max_num_iterations``. See :func:`auto_iterations`."""
     min_num_iterations: int = 1000
     """Floor of the automatic length (the bundled 100x100 scene passes 30 dB by then)."""
+    max_train_minutes: Optional[float] = 18.0
+    """Stop training after this many minutes of the training loop (None: no limit), whichever of it and the run's
+    length comes first; the estimate of the end is printed after 100 steps (engine/time_budget.py). 18: a full-size
+    capture's default run, setup included, ends within 20 minutes on 2 CPU cores (docs/defaults.md)."""
     max_skipped_steps: int = 10
     """With a grad scaler (``--mixed-precision``, ``--use-grad-scaler``): stop after this many optimiser steps in a
     row that the scaler skipped for a non-finite loss or gradient. Each skip halves the scale (65536 -> 64 after 10),
@@ -142,12 +149,14 @@ class PoroTrainer(Trainer):
             pixels = int((dataset.cameras.width * dataset.cameras.height).sum())
             rays = self.pipeline.datamanager.config.train_num_rays_per_batch
             chosen = auto_iterations(pixels, rays, cfg.train_epochs, cfg.min_num_iterations, cfg.max_num_iterations)
-            if chosen != cfg.max_num_iterations:
-                CONSOLE.print(
-                    f"Training for {chosen} iterations: {cfg.train_epochs:g} passes over {pixels:,} training pixels "
-                    f"at {rays} rays per batch, within [{cfg.min_num_iterations}, {cfg.max_num_iterations}] "
-                    "(--train-epochs, --min-num-iterations, --max-num-iterations)."
-                )
+            passes = chosen * rays / max(1, pixels)
+            CONSOLE.print(
+                f"Training for {chosen} iterations ({passes:.2g} passes over {pixels:,} training pixels at {rays} rays "
+                f"per batch; --train-epochs {cfg.train_epochs:g} within [{cfg.min_num_iterations}, "
+                f"{cfg.max_num_iterations}], --min-num-iterations, --max-num-iterations), or "
+                + (f"{cfg.max_train_minutes:g} minutes (--max-train-minutes), whichever comes first."
+                   if getattr(cfg, "max_train_minutes", None) is not None else "without a time limit.")
+            )
             cfg.max_num_iterations = chosen
         optimizers = super().setup_optimizers()
         self._guard_optimizer_step(optimizers)
@@ -181,6 +190,16 @@ class PoroTrainer(Trainer):
         self.callbacks.append(
             TrainingCallback([TrainingCallbackLocation.AFTER_TRAIN_ITERATION], self._save_and_exit_if_interrupted)
         )
+        self._budget = TimeBudget(getattr(self.config, "max_train_minutes", None),
+                                  self._start_step + self.config.max_num_iterations)  # nerfstudio's loop's end
+        self.callbacks.append(TrainingCallback([TrainingCallbackLocation.AFTER_TRAIN_ITERATION], self._spend_budget))
+
+    def _spend_budget(self, step: int) -> None:
+        stop, message = self._budget.step_done(step)
+        if message is not None:
+            CONSOLE.print(message)
+        if stop:
+            self.stop_training = True  # nerfstudio's loop stops before the next step and saves its final checkpoint
 
     def train(self) -> None:
         """nerfstudio's training loop, with SIGINT and SIGTERM turned into a checkpoint and a clean exit."""

@@ -42,6 +42,7 @@ from poro_nerfstudio.sampling.marching import march_rays
 from poro_nerfstudio.sampling.occupancy_grid import OccupancyGrid
 from poro_nerfstudio.sampling.packed_samples import PackedSamples
 from poro_nerfstudio.sampling.sample_selection import select_kept, select_kept_and_evaluate, thin_samples
+from poro_nerfstudio.models.training_resolution import TrainingResolutionRender
 from poro_nerfstudio.viewer.preview import ViewerPreview
 
 if TYPE_CHECKING:  # the config imports this module (its _target); the model only reads the config's fields
@@ -56,7 +57,7 @@ Selection = Tuple[PackedSamples, Tensor, Tensor, Optional[Tensor]]
 """The kept samples, their logits and geometry features, and their weights (None: computed from the logits)."""
 
 
-class PoroNerfactoModel(ViewerPreview, Model):
+class PoroNerfactoModel(ViewerPreview, TrainingResolutionRender, Model):
     """The poro-nerfacto model. See the module docstring for one step."""
 
     config: PoroNerfactoModelConfig

@@ -135,6 +135,9 @@ class PoroNerfactoModelConfig(ModelConfig):
     off unbounded (render cost)."""
     normals_step: float = 4.0
     """Central-difference step of the normals, in delta0; 0: the exact (autograd) gradient."""
+    upsample_finer_cameras: bool = True
+    """Render a camera >= 1.5x finer than the training cameras (ns-eval of full-size photos trained downscaled) at the
+    training density, upsampled bilinearly (models/training_resolution.py). False: every pixel its own ray."""
     viewer_preview_step: Optional[float] = None
     """The viewer's moving frames march this many times the exact step (>= 1). None: 2 bounded, 1 unbounded."""
     viewer_bake_vertices: int = 2**21

@@ -14,7 +14,8 @@ exact.
 Contract with the model: it is a nerfstudio ``Model`` with ``config`` (the ``viewer_*`` settings,
 ``skip_empty_space``, ``early_stop_eps``, ``eval_num_rays_per_chunk``), ``occupancy_grid``, ``field``,
 ``delta0``, ``min_weight``, ``viewer_preview_step`` and the steps ``render_rays`` and ``march``, and it lists
-:class:`ViewerPreview` before ``Model`` among its bases, so that ``super()`` here is nerfstudio's render.
+:class:`ViewerPreview` first among its bases, so that ``super()`` here is the render every other caller gets
+(nerfstudio's, through :class:`~poro_nerfstudio.models.training_resolution.TrainingResolutionRender`).
 """
 
 from __future__ import annotations

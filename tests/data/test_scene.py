@@ -138,3 +138,21 @@ def test_describe_scene_tells_an_orbit_from_a_forward_facing_rig():
     rig = torch.stack([flat[:, 0], torch.zeros(9), flat[:, 1]], dim=-1)  # a 3x3 rig in y = 0, looking at a point 4 ahead
     facing = describe_scene(pinhole_cameras(look_at(rig, torch.tensor([0.0, 4.0, 0.0]))), box)
     assert 0 < facing[SCENE_SPREAD_KEY] < SURROUND_SPREAD and SCENE_REGION_KEY in facing
+
+
+def test_a_subject_before_a_backdrop_gets_the_subject_at_the_cube_centre(tmp_path):
+    """The geometry of LLFF's flower, rendered (benchmarks.forward_capture, 64 px, 10 views) and parsed as a user's
+    folder is: the optical axes meet at the subject, so the cube is centred on it and holds it, and the backdrop (3x
+    farther) lies outside, in the contraction (the rule docs/real_captures.md measured against cubes that hold both)."""
+    from benchmarks.forward_capture import BACKDROP, DEPTH, write_capture
+    from poro_nerfstudio.data.dataparsers import PoroAutoDataParserConfig
+
+    folder = write_capture(tmp_path / "capture", width=64, views=10, supersample=1)
+    outputs = PoroAutoDataParserConfig(data=folder).setup().get_dataparser_outputs("train")
+    c2w, scale = outputs.cameras.camera_to_worlds.float(), float(outputs.dataparser_scale)
+    region = describe_scene(outputs.cameras, outputs.scene_box.aabb)[SCENE_REGION_KEY]
+    forward = torch.nn.functional.normalize((-c2w[:, :3, 2]).mean(0), dim=0)
+    front, back = (float((corner - c2w[:, :3, 3].mean(0)) @ forward) for corner in region)
+    subject, backdrop = DEPTH * scale, BACKDROP * scale
+    assert front < subject < back < backdrop
+    assert abs((front + back) / 2 - subject) < 0.1 * subject  # centred where the axes meet (7% behind: jitter)
