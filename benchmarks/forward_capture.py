@@ -1,7 +1,7 @@
 """A forward-facing capture rendered from a procedural scene: a near subject in front of a textured surface some way
 behind it, the cameras facing both (the geometry of LLFF's flower: a flower before dense leaves), written as a
 nerfstudio-data folder (``transforms.json`` with its split, PNG images). The scene rules are checked on its geometry,
-not on a scene's name (``tests/data/test_forward_capture.py``; ``docs/real_captures.md``).
+not on a scene's name (``tests/data/test_scene.py``; ``docs/real_captures.md``).
 
     python -m benchmarks.forward_capture --out SCENES/forward_flower          # 504x378, 34 views, LLFF's hold-out
     python -m benchmarks.forward_capture --out /tmp/tiny --width 64 --views 10  # a tiny one, as the tests make

@@ -155,7 +155,7 @@ class PoroTrainer(Trainer):
                 f"per batch; --train-epochs {cfg.train_epochs:g} within [{cfg.min_num_iterations}, "
                 f"{cfg.max_num_iterations}], --min-num-iterations, --max-num-iterations), or "
                 + (f"{cfg.max_train_minutes:g} minutes (--max-train-minutes), whichever comes first."
-                   if getattr(cfg, "max_train_minutes", None) is not None else "without a time limit.")
+                   if cfg.max_train_minutes is not None else "without a time limit.")
             )
             cfg.max_num_iterations = chosen
         optimizers = super().setup_optimizers()

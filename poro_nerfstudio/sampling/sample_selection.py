@@ -56,12 +56,19 @@ Thinned = tuple[Int[Tensor, "m"], Float[Tensor, "m"], Float[Tensor, "m"], Float[
 
 
 class Kept(NamedTuple):
-    """The kept samples: their sorted indices into the marched ones, their mask, and the scan layout of their ray
+    """The kept samples: their sorted indices into the ``total`` marched ones, and the scan layout of their ray
     indices (built from the numbers the selection reads anyway, so the renderer's weights need no sync of their own)."""
 
     indices: Int[Tensor, "kept"]
-    mask: Bool[Tensor, "total_samples"]
     layout: PackedLayout
+    total: int
+
+    @property
+    def mask(self) -> Bool[Tensor, "total_samples"]:
+        """The kept samples as a mask over the marched ones (built on each call; training needs only the indices)."""
+        mask = torch.zeros(self.total, dtype=torch.bool, device=self.indices.device)
+        mask[self.indices] = True
+        return mask
 
 
 @torch.no_grad()
@@ -170,8 +177,6 @@ def select_samples(
 
     Example: a ray of 1,000 samples whose first 10 are opaque terminates in round 0 (32 evaluations, not 1,000).
     """
-    if positions.shape[0] == 0 or (early_stop_eps <= 0 and min_weight <= 0):
-        return None
     kept = select_kept(logits_fn, positions, ray_indices, num_rays, deltas, delta0, early_stop_eps, min_weight,
                        first_round)
     return None if kept is None else kept.mask
@@ -331,10 +336,8 @@ def _select_in_rounds(fn, positions, ray_indices, num_rays, deltas, delta0, earl
     kept_counts = torch.zeros_like(counts).index_add_(0, idx_rays, final.long())
     values = torch.cat([final.sum()[None], layout_stats(kept_counts, total)]).tolist()
     kept = idx.index_select(0, indices_where(final, values[0]))
-    keep = torch.zeros(total, dtype=torch.bool, device=device)
-    keep[kept] = True
     kept_layout = layout_from_counts(ray_indices.index_select(0, kept), num_rays, kept_counts, values[1:], total)
-    return Kept(kept, keep, kept_layout), logits, features
+    return Kept(kept, kept_layout, total), logits, features
 
 
 @torch.no_grad()

@@ -250,6 +250,7 @@ def test_kept_indices_and_layout_are_those_of_the_mask(seed, max_len):
     rounds = syncs.count - 1  # one read for the kept samples
     assert torch.equal(kept.mask, select_samples(fn, positions, ray_indices, num_rays, deltas, 0.01, 1e-4, 1e-3))
     assert torch.equal(kept.indices, torch.nonzero(kept.mask)[:, 0])
+    assert bool((kept.indices[1:] > kept.indices[:-1]).all()), "indices sorted and distinct (packed order)"
     ref = packed_layout(ray_indices[kept.indices], num_rays)
     assert (kept.layout.width, kept.layout.num_pieces, kept.layout.shift) == (ref.width, ref.num_pieces, ref.shift)
     assert torch.equal(kept.layout.write, ref.write)
