@@ -37,6 +37,10 @@ beside it as an anchor (``mle_mse_mult`` 100 and 1000), and MSE for the first 1,
 ``train_size`` (issue #35), at equal training time on dtu_scan65_full (1600x1200 photos): the training images'
 longer side, 800 (the default ``train_max_side``) against 400, scored on full-size test views.
 
+``unseen_prior`` (issue #35), at equal training time on the real captures: the unseen-view prior
+(:mod:`poro_nerfstudio.models.unseen_view_prior`) off and at three weights, and with the distortion loss on the
+same rays.
+
 ``widths``, at equal training time on lego_200 and mic_200 to 600 s: the field study's best change (MLP widths 32)
 against 64, both pinned by overrides so that the study does not change meaning when a default does.
 
@@ -233,6 +237,25 @@ STUDIES: Dict[str, Study] = {
         "training time: more steps (a grid update every 8 steps instead of 4), a coarser finest hash resolution "
         "(less capacity to paint single views), nerfacto's distortion loss (fewer floaters), a larger hash table, or a "
         "wider cone angle (steps that grow faster with distance: fewer samples per ray)?",
+    ),
+    "unseen_prior": Study(
+        variants=(
+            ("no prior", ((M + "unseen_patches", 0),)),  # every variant pinned: the study keeps its meaning
+            ("depth smoothness 1, 4 patches", ((M + "unseen_patches", 4), (M + "depth_smoothness_mult", 1.0))),
+            ("depth smoothness 10, 4 patches", ((M + "unseen_patches", 4), (M + "depth_smoothness_mult", 10.0))),
+            ("depth smoothness 1 + distortion 0.01, 4 patches", (
+                (M + "unseen_patches", 4), (M + "depth_smoothness_mult", 1.0), (M + "unseen_distortion_mult", 0.01))),
+            ("depth smoothness 30, 4 patches (the default around the subject since this study)", (
+                (M + "unseen_patches", 4), (M + "depth_smoothness_mult", 30.0))),
+        ),
+        scenes=("dtu_scan65", "horns"),
+        points="300,600",
+        unit="s",
+        rays_per_batch=None,
+        eval_views=8,  # every test image of both real captures (dtu_scan65 has 7)
+        question="Does a prior on views between the training cameras (RegNeRF's depth smoothness on 8x8 patches, in "
+        "nerfacto's bounded ray coordinate, and the distortion loss on the same rays) close the gap from the training "
+        "views to the test views of the real captures at a fixed training time?",
     ),
     "train_size": Study(
         variants=(

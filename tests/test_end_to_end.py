@@ -76,7 +76,7 @@ def test_training_starts_by_saying_what_it_chose_for_the_scene(trained: Path):
     text = flat((trained / "train_output.txt").read_text())
     assert ("Scene: bounded (every camera outside the scene box). Field box [-1.5, -1.5, -1.5] to [1.5, 1.5, 1.5], no "
             "contraction; near plane 0.05; hash grid 16 to 1024 over 8 levels; steps of 0.04; no sample budget; "
-            "background white; distortion loss 0; 12 iterations.") in text, text[-3000:]
+            "background white; distortion loss 0; no unseen-view prior; 12 iterations.") in text, text[-3000:]
 
 
 @pytest.mark.slow

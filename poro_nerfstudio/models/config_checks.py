@@ -69,6 +69,15 @@ def check_model_config(cfg) -> None:
         raise ValueError(f"--pipeline.model.min-weight must be in [0, 1), got {cfg.min_weight}; try 1e-3.")
     if cfg.distortion_loss_mult is not None and not cfg.distortion_loss_mult >= 0:
         raise ValueError(f"--pipeline.model.distortion-loss-mult must be >= 0, got {cfg.distortion_loss_mult}.")
+    if cfg.unseen_patches is not None and not (isinstance(cfg.unseen_patches, int) and cfg.unseen_patches >= 0):
+        raise ValueError(f"--pipeline.model.unseen-patches must be an integer >= 0 (0: no unseen-view prior), got "
+                         f"{cfg.unseen_patches}.")
+    if not (isinstance(cfg.unseen_patch_size, int) and cfg.unseen_patch_size >= 2):
+        raise ValueError(f"--pipeline.model.unseen-patch-size must be an integer >= 2 (a patch needs neighbouring "
+                         f"pixels), got {cfg.unseen_patch_size}.")
+    for name in ("unseen_extrapolation", "depth_smoothness_mult", "unseen_distortion_mult"):
+        if not getattr(cfg, name) >= 0:
+            raise ValueError(f"--pipeline.model.{name.replace('_', '-')} must be >= 0, got {getattr(cfg, name)}.")
     if not 0 <= cfg.early_stop_eps < 1:
         raise ValueError(f"--pipeline.model.early-stop-eps must be in [0, 1), got {cfg.early_stop_eps}.")
     if cfg.max_samples_per_ray is not None and cfg.max_samples_per_ray < 0:

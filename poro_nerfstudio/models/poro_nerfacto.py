@@ -11,7 +11,9 @@ One training step, for a batch of rays:
 4. in training, the rho head (with grad) gives the logits ``a`` of the survivors (in rendering, the no-grad pass's own
    outputs are kept), and the colour head runs on the survivors only;
 5. the porosity renderer (:mod:`poro_nerfstudio.rendering.transmittance`, :mod:`poro_nerfstudio.rendering.compositing`) composites them in log space;
-6. the loss is MSE on the composite or the MLE loss over termination events (:mod:`poro_nerfstudio.rendering.losses`).
+6. the loss is MSE on the composite or the MLE loss over termination events (:mod:`poro_nerfstudio.rendering.losses`);
+7. on captures around their subject, patches from poses between the training cameras go through steps 1-5 too and
+   add a depth-smoothness loss (:mod:`poro_nerfstudio.models.unseen_view_prior`).
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ from poro_nerfstudio.sampling.occupancy_grid import OccupancyGrid
 from poro_nerfstudio.sampling.packed_samples import PackedSamples
 from poro_nerfstudio.sampling.sample_selection import select_kept, select_kept_and_evaluate, thin_samples
 from poro_nerfstudio.models.training_resolution import TrainingResolutionRender
+from poro_nerfstudio.models.unseen_view_prior import UnseenViewPrior
 from poro_nerfstudio.viewer.preview import ViewerPreview
 
 if TYPE_CHECKING:  # the config imports this module (its _target); the model only reads the config's fields
@@ -57,7 +60,7 @@ Selection = Tuple[PackedSamples, Tensor, Tensor, Optional[Tensor]]
 """The kept samples, their logits and geometry features, and their weights (None: computed from the logits)."""
 
 
-class PoroNerfactoModel(ViewerPreview, TrainingResolutionRender, Model):
+class PoroNerfactoModel(ViewerPreview, TrainingResolutionRender, UnseenViewPrior, Model):
     """The poro-nerfacto model. See the module docstring for one step."""
 
     config: PoroNerfactoModelConfig
@@ -180,6 +183,8 @@ class PoroNerfactoModel(ViewerPreview, TrainingResolutionRender, Model):
                 n=self.config.occ_update_every,
             )
 
+        if self.settings.unseen_patches > 0:
+            self.setup_unseen_views(training_callback_attributes.pipeline.datamanager.train_dataset.cameras)
         if self.config.skip_empty_space and not self.bounded and self.config.mark_invisible_cells:
             cameras = training_callback_attributes.pipeline.datamanager.train_dataset.cameras
             self.occupancy_grid.mark_invisible_cells(
@@ -215,7 +220,11 @@ class PoroNerfactoModel(ViewerPreview, TrainingResolutionRender, Model):
         """Render a batch of rays (nerfstudio's forward): the steps of the module docstring."""
         if self.training:
             self.camera_optimizer.apply_to_raybundle(ray_bundle)
-        return self.render_rays(ray_bundle)
+        outputs = self.render_rays(ray_bundle)
+        unseen = self.unseen_outputs()  # None unless training with the unseen-view prior
+        if unseen is not None:
+            outputs["unseen_samples"] = unseen
+        return outputs
 
     def render_rays(self, ray_bundle: RayBundle, march: Optional[Callable[[Tensor, Tensor], PackedSamples]] = None,
                     select: Optional[Callable[[PackedSamples], Selection]] = None,
@@ -377,6 +386,7 @@ class PoroNerfactoModel(ViewerPreview, TrainingResolutionRender, Model):
             )
             loss_dict["distortion_loss"] = self.distortion_loss_mult * per_ray.mean()
         if self.training:
+            loss_dict.update(self.unseen_losses(outputs.get("unseen_samples")))
             self.camera_optimizer.get_loss_dict(loss_dict)
         return loss_dict
 

@@ -129,6 +129,23 @@ class PoroNerfactoModelConfig(ModelConfig):
     """Drop the samples after a ray's transmittance falls below this (nerfacc's value). 0: off."""
     distortion_loss_mult: Optional[float] = None
     """Weight of mip-NeRF 360's distortion loss. 0: off. None: 0 bounded, 0.01 unbounded (nerfacto: 0.002)."""
+    # -- a prior for unseen views (models.unseen_view_prior)
+    unseen_patches: Optional[int] = None
+    """Patches rendered per step from poses between the training cameras, for the unseen-view losses below (RegNeRF's
+    unobserved viewpoints). 0: off. None: 4 for cameras around the subject (dtu_scan65, 600 s: +1.5 dB), 0 facing it
+    (horns: -1.7 dB) and bounded."""
+    unseen_patch_size: int = 8
+    """Side of each unseen-view patch in pixels (RegNeRF: 8)."""
+    unseen_extrapolation: float = 0.5
+    """How far past the two training cameras a patch's pose may reach, as a fraction of their distance (0: between
+    them only)."""
+    depth_smoothness_mult: float = 30.0
+    """Weight of RegNeRF's depth smoothness on the unseen patches, on nerfacto's bounded ray coordinate (whose steps
+    at the subject are ~0.1-0.2 of the world's, so RegNeRF's 0.1 on world depths is ~0.1-0.6 here). dtu_scan65, 300 s:
+    1 / 10 / 30 gave +0.5 / +0.6 / +1.1 dB."""
+    unseen_distortion_mult: float = 0.0
+    """Weight of the distortion loss on the unseen patches' rays. 0 (off): 0.01 beside depth smoothness 1 lost 0.7 dB
+    on dtu_scan65 at 300 s."""
     # -- outputs after training
     eval_normals: Optional[bool] = None
     """Outside training, also output "normals" and "depth_with_background" (ns-export reads them). None: on bounded,

@@ -26,6 +26,7 @@ field box                  the scene box       the focus cube x ``focus_margin``
 ``distortion_loss_mult``   0                   0.01
 ``grid_levels``            1                   4
 ``camera_optimizer_mode``  off                 off
+``unseen_patches``         0                   4 around, 0 facing
 =========================  ==================  ==================================
 
 Pure: reads the config and the metadata, writes neither. Where it breaks: a config value the user set always wins,
@@ -70,6 +71,8 @@ class SceneSettings:
     distortion_loss_mult: float
     grid_levels: int
     camera_optimizer_mode: str
+    unseen_patches: int
+    """Unseen-view patches per step (:mod:`poro_nerfstudio.models.unseen_view_prior`); 0: no prior."""
 
     def describe(self, field: str, iterations: int) -> str:
         """What the model chose for this scene, as one paragraph printed when training starts (each value is a
@@ -91,9 +94,11 @@ class SceneSettings:
         if self.shell_cone_angle > 0:
             steps += f" (1/{round(1 / self.shell_cone_angle)} past the box when rendering)"
         budget = f"at most {self.max_samples_per_ray} samples per ray" if self.max_samples_per_ray else "no sample budget"
+        prior = (f"depth smoothness on {self.unseen_patches} unseen-view patches per step" if self.unseen_patches
+                 else "no unseen-view prior")
         return (f"Scene: {kind}. {box}; near plane {self.near_plane:.3g}; {field}; {steps}; {budget}; "
                 f"background {self.background_color}; distortion loss "
-                f"{self.distortion_loss_mult:g}; {iterations} iterations. Each is a --pipeline.model option "
+                f"{self.distortion_loss_mult:g}; {prior}; {iterations} iterations. Each is a --pipeline.model option "
                 "(docs/defaults.md).")
 
 
@@ -157,4 +162,5 @@ def resolve_scene_settings(cfg, metadata: Optional[Mapping], scene_aabb: Tensor)
         distortion_loss_mult=_per_scene(cfg.distortion_loss_mult, bounded, 0.0, 0.01),
         grid_levels=_per_scene(cfg.grid_levels, bounded, 1, 4),
         camera_optimizer_mode=camera_mode,
+        unseen_patches=_per_scene(cfg.unseen_patches, bounded, 0, 4 if surround else 0),
     )

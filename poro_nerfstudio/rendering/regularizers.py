@@ -57,3 +57,24 @@ def distortion_loss_packed(
     wm_before = exclusive_cumsum_packed(weights * mids, ray_indices, num_rays)
     per_sample = 2 * weights * (mids * w_before - wm_before) + weights**2 * (s_ends - s_starts) / 3
     return accumulate_along_rays(per_sample, None, ray_indices=ray_indices, num_rays=num_rays)[:, 0]
+
+
+def depth_smoothness_loss(depth: Float[Tensor, "num_patches size size"]) -> Tensor:
+    """RegNeRF's depth smoothness on rendered patches (Niemeyer et al. 2022, eq. 4, as its code averages it): the mean
+    over patches and pixels ``(i, j) < (S - 1, S - 1)`` of
+
+    .. math::
+
+        (d_{i,j} - d_{i+1,j})^2 + (d_{i,j} - d_{i,j+1})^2 .
+
+    It is zero for a constant patch and penalises the depth jumps of floaters and fog in views no training image
+    sees. Depth should be in a bounded coordinate (poro-nerfacto gives the expected ``piecewise_spacing``, the
+    background at the ray's far end), or distant content dominates. Needs ``S >= 2``.
+
+    Example: the patch ``[[0, 1], [0, 1]]`` has one pixel pair term ``(0 - 0)^2 + (0 - 1)^2 = 1``: 1.
+    """
+    if depth.ndim != 3 or depth.shape[1] != depth.shape[2] or depth.shape[1] < 2:
+        raise ValueError(f"depth must be [num_patches, S, S] with S >= 2, got {tuple(depth.shape)}")
+    down = depth[:, :-1, :-1] - depth[:, 1:, :-1]
+    right = depth[:, :-1, :-1] - depth[:, :-1, 1:]
+    return (down**2 + right**2).mean()

@@ -78,8 +78,8 @@ def test_model_sets_the_window_from_the_step_before_each_step_and_on_load():
     """With ``hash_anneal_steps``, the window of step 0 at setup, the training callback's step before each
     iteration, and ``update_to_step`` (which nerfstudio's ``load_pipeline`` calls with the checkpoint's step)."""
     around = {SCENE_BOUNDED_KEY: False, SCENE_SPREAD_KEY: SURROUND_SPREAD}
-    model = PoroNerfactoModelConfig(hash_anneal_steps=400).setup(scene_box=SceneBox(aabb=BOX), num_train_data=4,
-                                                                 metadata=around)
+    model = PoroNerfactoModelConfig(hash_anneal_steps=400, unseen_patches=0).setup(  # no prior: no cameras needed
+        scene_box=SceneBox(aabb=BOX), num_train_data=4, metadata=around)
     torch.testing.assert_close(model.field.level_weights, level_window(4.0, 16, 2))
     (callback,) = [c for c in model.get_training_callbacks(None) if c.func == model.update_to_step]
     callback.run_callback_at_location(200, callback.where_to_run[0])

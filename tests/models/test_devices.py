@@ -5,13 +5,15 @@ the code creates without naming a device (``torch.tensor([...])``, ``torch.arang
 op that mixes it with the model's tensors raises, where on CUDA it would raise "Expected all tensors to be on the
 same device". The run covers what a GPU user meets: the training callbacks (the occupancy grid's update), a training
 step (forward, metrics, losses, backward), an eval image with its metrics, the viewer's moving and resting frames and
-a checkpoint's round trip; for a bounded scene (normals), an unbounded one (contraction, shell, distortion loss,
-sample budget) and poro-plenoxels' voxel field (trilinear gathers, total variation, growth).
+a checkpoint's round trip; for a bounded scene (normals), an unbounded one around its subject (contraction, shell,
+distortion loss, sample budget, the unseen-view prior's poses and patches) and poro-plenoxels' voxel field (trilinear
+gathers, total variation, growth).
 """
 
 from __future__ import annotations
 
 import io
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -27,6 +29,7 @@ from poro_nerfstudio.models.poro_nerfacto_config import PoroNerfactoModelConfig
 from poro_nerfstudio.models.poro_plenoxels import PoroPlenoxelsModelConfig
 from tests.benchmarks.test_bench_render import small_camera
 from tests.models.test_poro_nerfacto import camera_rays
+from tests.models.test_unseen_view_prior import ring_cameras
 
 BOUNDED = {SCENE_BOUNDED_KEY: True}
 UNBOUNDED = {SCENE_BOUNDED_KEY: False, SCENE_REGION_KEY: [[-0.5, -0.5, -0.5], [0.5, 0.5, 0.5]], SCENE_NEAR_KEY: 0.3,
@@ -55,9 +58,10 @@ def assert_on_cpu(*results: dict) -> None:
                 assert value.device.type == "cpu", f"{key} is on {value.device}"
 
 
-def train_steps(model, rays: RayBundle, image: torch.Tensor, steps: int = 2) -> None:
+def train_steps(model, rays: RayBundle, image: torch.Tensor, train_cameras: Cameras, steps: int = 2) -> None:
+    pipeline = SimpleNamespace(datamanager=SimpleNamespace(train_dataset=SimpleNamespace(cameras=train_cameras)))
     callbacks = model.get_training_callbacks(TrainingCallbackAttributes(optimizers=None, grad_scaler=None, trainer=None,
-                                                                        pipeline=None))
+                                                                        pipeline=pipeline))
     model.train()
     for step in range(steps):
         for callback in callbacks:
@@ -109,8 +113,11 @@ def test_no_tensor_is_created_off_the_models_device(kind, monkeypatch):
     monkeypatch.setattr(model, "ssim", on_the_cpu(model.ssim))
     rays, image = camera_rays(8), torch.rand(64, 3)
     camera, batch = small_camera(16), {"image": torch.rand(16, 16, 3)}
+    train_cameras = ring_cameras()  # on the CPU, as the datamanager's are
     with torch.device("meta"):
-        train_steps(model, rays, image)
+        train_steps(model, rays, image, train_cameras)
+        if kind == "unbounded":
+            assert model.unseen_sampler is not None  # the prior ran in those steps
         with torch.no_grad():
             render_everything(model, camera, batch)
 

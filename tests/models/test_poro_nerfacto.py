@@ -178,6 +178,7 @@ def test_per_scene_defaults(bounded, spread):
                   shell=1 / 32 if cone < 1 / 32 else 0.0)  # 0: the shell's steps equal the cube's (no third phase)
     )
     assert model.max_samples_per_ray == (0 if bounded else 48)
+    assert model.settings.unseen_patches == (4 if not bounded and spread >= SURROUND_SPREAD else 0)  # the prior
     assert model.field.level_weights is None  # coarse-to-fine hash levels: off for every scene by default
     assert model.eval_normals == bounded  # export outputs: off where whole-image renders are the slow part
     assert model.field.encoding.max_res == (1024 if bounded else 512)
@@ -273,6 +274,10 @@ def test_a_checkpoint_from_another_region_is_refused():
         (dict(min_weight=1.0), "min-weight must be in"),
         (dict(mle_eps=0.5), "mle-eps must be in"),
         (dict(max_samples_per_ray=-1), "max-samples-per-ray must be >= 0"),
+        (dict(unseen_patches=-1), r"unseen-patches must be an integer >= 0 \(0: no unseen-view prior\)"),
+        (dict(unseen_patch_size=1), r"unseen-patch-size must be an integer >= 2"),
+        (dict(depth_smoothness_mult=-0.1), "depth-smoothness-mult must be >= 0"),
+        (dict(unseen_extrapolation=-1.0), "unseen-extrapolation must be >= 0"),
         (dict(init_accumulation=1.0), "init-accumulation must be in"),
         (dict(early_stop_eps=1.0), "early-stop-eps must be in"),
         (dict(mle_temp=1e-39), "mle-temp must be >= 1.18e-38"),
@@ -284,7 +289,8 @@ def test_a_checkpoint_from_another_region_is_refused():
         (dict(viewer_preview_fps=-1.0), r"viewer-preview-fps must be a number >= 0 \(0: nerfstudio's 30\)"),
         (dict(viewer_bake_vertices=-1), r"viewer-bake-vertices must be an int >= 0 \(0: no bake\)"),
     ],
-    ids=["near>=far", "focus_margin", "min_weight", "mle_eps", "budget", "init_accumulation", "early_stop", "mle_temp",
+    ids=["near>=far", "focus_margin", "min_weight", "mle_eps", "budget", "unseen_patches", "unseen_patch_size",
+         "depth_smoothness_mult", "unseen_extrapolation", "init_accumulation", "early_stop", "mle_temp",
          "mle_start_step", "mle_mse_mult", "schedule_without_mle", "viewer_preview_step",
          "viewer_threads", "viewer_preview_fps", "viewer_bake_vertices"],
 )

@@ -34,6 +34,8 @@ def test_around_and_facing_captures_differ_only_where_the_table_says(spread, mar
     centre, half = region.mean(0), (region[1] - region[0]) / 2 * margin
     torch.testing.assert_close(s.region, torch.stack([centre - half, centre + half]))
     assert f"growing as {cone} of the distance" in s.describe("f", 1)
+    prior = "depth smoothness on 4 unseen-view patches per step" if spread > 0.1 else "no unseen-view prior"
+    assert (s.unseen_patches == 4) == (spread > 0.1) and f"; {prior}; 1 iterations." in s.describe("f", 1)
 
 
 def test_a_bounded_scene_and_a_users_value_that_wins():

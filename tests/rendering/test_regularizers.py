@@ -50,3 +50,20 @@ def test_worked_example_and_spacing():
     assert loss.item() == pytest.approx(0.25 + 0.05 / 3, rel=1e-12)
     s = piecewise_spacing(torch.tensor([0.05, 1.0, 1000.0]), 0.05, 1000.0)
     torch.testing.assert_close(s, torch.tensor([0.0, 0.475 / 0.9745, 1.0]))
+
+
+def test_depth_smoothness_is_a_slow_loop_over_pixel_pairs():
+    from poro_nerfstudio.rendering.regularizers import depth_smoothness_loss
+
+    depth = torch.rand(3, 5, 5, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    total, count = 0.0, 0
+    for p in range(3):
+        for i in range(4):
+            for j in range(4):
+                total += float((depth[p, i, j] - depth[p, i + 1, j]) ** 2 + (depth[p, i, j] - depth[p, i, j + 1]) ** 2)
+                count += 1
+    assert float(depth_smoothness_loss(depth)) == pytest.approx(total / count, rel=1e-12)
+    assert float(depth_smoothness_loss(torch.tensor([[[0.0, 1.0], [0.0, 1.0]]]))) == 1.0  # the docstring's example
+    assert float(depth_smoothness_loss(torch.full((2, 4, 4), 0.7))) == 0.0
+    with pytest.raises(ValueError, match="S >= 2"):
+        depth_smoothness_loss(torch.zeros(2, 4, 3))

@@ -1,0 +1,86 @@
+r"""A prior for views no training image sees: losses on small patches rendered from poses between the cameras.
+
+With ``unseen_patches`` > 0, each training step also renders that many ``unseen_patch_size``-square patches from poses
+drawn between neighbouring training cameras (:class:`poro_nerfstudio.sampling.unseen_views.UnseenViewSampler`), with
+gradients, and adds to the loss
+
+.. math::
+
+    \lambda_{DS}\, \mathcal{L}_{DS}(\bar s) + \lambda_{dist}\, \overline{\mathcal{L}_{dist}},
+    \qquad \bar s_r = \sum_i w_i\, s(t_i) + \Big(1 - \sum_i w_i\Big)\, s(t_{far}),
+
+RegNeRF's depth smoothness (:func:`~poro_nerfstudio.rendering.regularizers.depth_smoothness_loss`,
+``depth_smoothness_mult``) of each patch's expected ray coordinate ``s`` (nerfacto's spacing, bounded in [0, 1];
+a ray that escapes ends at the marcher's far bound ``t_far``), and the distortion loss of the patches' rays
+(``unseen_distortion_mult``). The patches carry no colour target. The training cameras are read from the
+datamanager when training callbacks are set up (:meth:`UnseenViewPrior.setup_unseen_views`), so ``ns-eval`` and
+``ns-render`` never build the sampler.
+
+What it costs: ``unseen_patches * unseen_patch_size^2`` more rays through the training forward and backward
+(4 patches of 8 x 8: 256 rays, an eighth of a 2,048-ray batch); with less sharp surfaces, more samples per ray: on
+dtu_scan65 17-28 % fewer steps in 600 s, for +1.4 to +2.2 dB (``docs/real_captures.md``). Where it breaks: nothing
+here anneals RegNeRF's sample range; the prior assumes depth is smooth between neighbouring pixels of a view between
+the cameras, which the edges of a forward-facing capture's subject against a far background violate (horns lost
+1.7 dB, so it is off there).
+"""
+
+from __future__ import annotations
+
+from typing import Dict, Optional
+
+import torch
+from torch import Tensor
+
+from nerfstudio.cameras.rays import RayBundle
+
+from poro_nerfstudio.rendering import compositing, regularizers
+from poro_nerfstudio.sampling.unseen_views import UnseenViewSampler
+
+
+class UnseenViewPrior:
+    """Mixin for :class:`~poro_nerfstudio.models.poro_nerfacto.PoroNerfactoModel`: the module docstring's losses.
+    The model provides ``settings``, ``config``, ``render_rays``, ``_far_ends``, ``near_plane`` and ``device``."""
+
+    unseen_sampler: Optional[UnseenViewSampler] = None
+
+    def setup_unseen_views(self, cameras) -> None:
+        """Build the pose sampler from nerfstudio ``Cameras`` (the training set's), when the prior is on."""
+        if self.settings.unseen_patches <= 0:
+            return
+        intrinsics = torch.cat([cameras.fx, cameras.fy, cameras.cx, cameras.cy], dim=-1)
+        sizes = torch.cat([cameras.width, cameras.height], dim=-1)
+        self.unseen_sampler = UnseenViewSampler(cameras.camera_to_worlds, intrinsics, sizes,
+                                                extrapolation=self.config.unseen_extrapolation).to(self.device)
+
+    def unseen_outputs(self) -> Optional[Dict[str, Tensor]]:
+        """Render this step's unseen patches (training only): their packed samples and far ends, or None when off."""
+        if not self.training or self.unseen_sampler is None:
+            return None
+        size = self.config.unseen_patch_size
+        origins, directions, cams = self.unseen_sampler.draw(self.settings.unseen_patches, size)
+        bundle = RayBundle(origins=origins, directions=directions, pixel_area=torch.ones_like(origins[:, :1]),
+                           camera_indices=cams[:, None])
+        out = self.render_rays(bundle, with_normals=False)
+        samples = dict(out["samples"])
+        samples["t_far"] = self._far_ends(origins, directions)[:, None]
+        return samples
+
+    def unseen_losses(self, samples: Optional[Dict[str, Tensor]]) -> Dict[str, Tensor]:
+        """The module docstring's losses of :meth:`unseen_outputs`' patches (an empty dict when there are none)."""
+        if samples is None:
+            return {}
+        cfg, size = self.config, self.config.unseen_patch_size
+        spacing = lambda t: regularizers.piecewise_spacing(t, self.near_plane, cfg.far_plane)  # noqa: E731
+        s_starts, s_ends = spacing(samples["t_starts"]), spacing(samples["t_ends"])
+        losses = {}
+        if cfg.depth_smoothness_mult > 0:
+            s_bar = compositing.expected_depth_with_background(
+                samples["weights"], (s_starts + s_ends) / 2, spacing(samples["t_far"]), samples["ray_indices"],
+                samples["num_rays"])
+            patches = s_bar.reshape(-1, size, size)
+            losses["depth_smoothness_loss"] = cfg.depth_smoothness_mult * regularizers.depth_smoothness_loss(patches)
+        if cfg.unseen_distortion_mult > 0:
+            per_ray = regularizers.distortion_loss_packed(samples["weights"], s_starts, s_ends, samples["ray_indices"],
+                                                          samples["num_rays"])
+            losses["unseen_distortion_loss"] = cfg.unseen_distortion_mult * per_ray.mean()
+        return losses
