@@ -5,8 +5,8 @@
 
 Each run is a folder the benchmark harness trained (:func:`benchmarks.runs.load_trained`); the views are indices
 into the scene's test split (dtu_scan65's 0 and 6 are its images 000000 and 000048, the corners of its camera cap).
-Writes the PNG (a row per view: photo, then one column per run, each labelled with its PSNR to the photo) and a
-markdown table beside it (``.md``) with the per-view PSNRs and the command.
+Writes the PNG (a row per view: photo, then one column per run, each labelled with its PSNR to the photo; the command
+in its ``Command`` text chunk) and a markdown table beside it (``.md``) with the per-view PSNRs and the command.
 """
 
 from __future__ import annotations
@@ -82,8 +82,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     for y, row in enumerate(tiles):
         for x, tile in enumerate(row):
             sheet.paste(tile, (x * w, y * h))
+    from PIL.PngImagePlugin import PngInfo
+
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    sheet.save(args.out)
+    info = PngInfo()
+    info.add_text("Command", facts["command"])  # as every committed figure names the command that made it
+    sheet.save(args.out, pnginfo=info)
     facts = provenance.finish(facts)
     notes = [f"{label}: {provenance.shown_path(d, '--run-dirs')}, step {s}"
              for label, d, s in zip(args.labels, args.run_dirs, steps)]

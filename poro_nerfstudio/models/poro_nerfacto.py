@@ -12,8 +12,7 @@ One training step, for a batch of rays:
    outputs are kept), and the colour head runs on the survivors only;
 5. the porosity renderer (:mod:`poro_nerfstudio.rendering.transmittance`, :mod:`poro_nerfstudio.rendering.compositing`) composites them in log space;
 6. the loss is MSE on the composite or the MLE loss over termination events (:mod:`poro_nerfstudio.rendering.losses`);
-7. on captures around their subject, patches from poses between the training cameras go through steps 1-5 too and
-   add a depth-smoothness loss (:mod:`poro_nerfstudio.models.unseen_view_prior`).
+   around a subject, patches between the cameras add depth smoothness (:mod:`poro_nerfstudio.models.unseen_view_prior`).
 """
 
 from __future__ import annotations
@@ -183,13 +182,11 @@ class PoroNerfactoModel(ViewerPreview, TrainingResolutionRender, UnseenViewPrior
                 n=self.config.occ_update_every,
             )
 
-        if self.settings.unseen_patches > 0:
-            self.setup_unseen_views(training_callback_attributes.pipeline.datamanager.train_dataset.cameras)
+        self.setup_unseen_views(training_callback_attributes)  # the prior's poses, when it is on
         if self.config.skip_empty_space and not self.bounded and self.config.mark_invisible_cells:
             cameras = training_callback_attributes.pipeline.datamanager.train_dataset.cameras
             self.occupancy_grid.mark_invisible_cells(
-                cameras.camera_to_worlds,
-                torch.cat([cameras.fx, cameras.fy, cameras.cx, cameras.cy], dim=-1),
+                cameras.camera_to_worlds, torch.cat([cameras.fx, cameras.fy, cameras.cx, cameras.cy], dim=-1),
                 torch.cat([cameras.width, cameras.height], dim=-1),
             )
         return [
@@ -220,11 +217,7 @@ class PoroNerfactoModel(ViewerPreview, TrainingResolutionRender, UnseenViewPrior
         """Render a batch of rays (nerfstudio's forward): the steps of the module docstring."""
         if self.training:
             self.camera_optimizer.apply_to_raybundle(ray_bundle)
-        outputs = self.render_rays(ray_bundle)
-        unseen = self.unseen_outputs()  # None unless training with the unseen-view prior
-        if unseen is not None:
-            outputs["unseen_samples"] = unseen
-        return outputs
+        return {**self.render_rays(ray_bundle), **self.unseen_outputs()}  # {} unless training with the prior
 
     def render_rays(self, ray_bundle: RayBundle, march: Optional[Callable[[Tensor, Tensor], PackedSamples]] = None,
                     select: Optional[Callable[[PackedSamples], Selection]] = None,

@@ -43,19 +43,22 @@ class UnseenViewPrior:
 
     unseen_sampler: Optional[UnseenViewSampler] = None
 
-    def setup_unseen_views(self, cameras) -> None:
-        """Build the pose sampler from nerfstudio ``Cameras`` (the training set's), when the prior is on."""
+    def setup_unseen_views(self, attributes) -> None:
+        """Build the pose sampler from the training set's ``Cameras`` (``attributes``: nerfstudio's
+        ``TrainingCallbackAttributes``, whose pipeline's datamanager holds them), when the prior is on."""
         if self.settings.unseen_patches <= 0:
             return
+        cameras = attributes.pipeline.datamanager.train_dataset.cameras
         intrinsics = torch.cat([cameras.fx, cameras.fy, cameras.cx, cameras.cy], dim=-1)
         sizes = torch.cat([cameras.width, cameras.height], dim=-1)
         self.unseen_sampler = UnseenViewSampler(cameras.camera_to_worlds, intrinsics, sizes,
                                                 extrapolation=self.config.unseen_extrapolation).to(self.device)
 
-    def unseen_outputs(self) -> Optional[Dict[str, Tensor]]:
-        """Render this step's unseen patches (training only): their packed samples and far ends, or None when off."""
+    def unseen_outputs(self) -> Dict[str, Dict[str, Tensor]]:
+        """Render this step's unseen patches (training only): ``{"unseen_samples": their packed samples and far
+        ends}``, or ``{}`` when off."""
         if not self.training or self.unseen_sampler is None:
-            return None
+            return {}
         size = self.config.unseen_patch_size
         origins, directions, cams = self.unseen_sampler.draw(self.settings.unseen_patches, size)
         bundle = RayBundle(origins=origins, directions=directions, pixel_area=torch.ones_like(origins[:, :1]),
@@ -63,7 +66,7 @@ class UnseenViewPrior:
         out = self.render_rays(bundle, with_normals=False)
         samples = dict(out["samples"])
         samples["t_far"] = self._far_ends(origins, directions)[:, None]
-        return samples
+        return {"unseen_samples": samples}
 
     def unseen_losses(self, samples: Optional[Dict[str, Tensor]]) -> Dict[str, Tensor]:
         """The module docstring's losses of :meth:`unseen_outputs`' patches (an empty dict when there are none)."""

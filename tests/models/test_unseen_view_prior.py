@@ -7,6 +7,7 @@ The reference is a slow loop over the patches' packed samples in float64, in the
 from __future__ import annotations
 
 import math
+from types import SimpleNamespace
 
 import torch
 
@@ -15,6 +16,12 @@ from nerfstudio.cameras.cameras import Cameras
 from poro_nerfstudio.rendering.regularizers import distortion_loss_packed, piecewise_spacing
 from tests.models.test_poro_nerfacto import BallField, camera_rays, fill_grid, make_model
 from tests.sampling.test_unseen_views import look_at_poses
+
+
+def attributes(cameras: Cameras) -> SimpleNamespace:
+    """What the model reads of nerfstudio's ``TrainingCallbackAttributes``: the training set's cameras."""
+    return SimpleNamespace(pipeline=SimpleNamespace(datamanager=SimpleNamespace(train_dataset=SimpleNamespace(
+        cameras=cameras))))
 
 
 def ring_cameras(n: int = 8) -> Cameras:
@@ -26,7 +33,7 @@ def ring_cameras(n: int = 8) -> Cameras:
 def trained_step(**config):
     model = make_model(BallField(), **config)
     fill_grid(model)
-    model.setup_unseen_views(ring_cameras())
+    model.setup_unseen_views(attributes(ring_cameras()))
     model.train()
     torch.manual_seed(3)
     rays = camera_rays(8)
@@ -68,7 +75,7 @@ def test_the_depth_smoothness_reaches_the_fields_parameters():
     model = make_model(BallField(), unseen_patches=4)
     region = model.settings.region
     model.field = field = model._make_field(region, float((region[1] - region[0]).norm()))  # the hash-grid field
-    model.setup_unseen_views(ring_cameras())
+    model.setup_unseen_views(attributes(ring_cameras()))
     model.train()
     torch.manual_seed(5)
     outputs = model.get_outputs(camera_rays(4))
