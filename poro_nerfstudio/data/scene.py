@@ -11,7 +11,7 @@ All of them read only camera poses and intrinsics, so a run and its ``ns-eval`` 
 
 from __future__ import annotations
 
-from typing import Any, Dict, Optional
+from typing import Any, Dict, Optional, Tuple
 
 import torch
 from jaxtyping import Float
@@ -42,6 +42,13 @@ MIN_AXIS_SPREAD = 3e-3
 """:func:`focus_point` trusts the focus point when the smallest eigenvalue of ``mean_i (I - d_i d_i^T)`` (the mean
 squared sine of the axes' angle to that eigenvector) is at least this: about 3 degrees of spread. Nearly parallel
 axes meet wherever pose noise puts them. horns: 0.017 (14 degrees of spread), dtu_scan65: 0.31."""
+
+
+def pinhole_arrays(cameras: Cameras) -> Tuple[Float[Tensor, "n 3 4"], Float[Tensor, "n 4"], Float[Tensor, "n 2"]]:
+    """nerfstudio ``Cameras`` as the plain arrays the samplers take: poses ``camera_to_worlds`` [n, 3, 4], intrinsics
+    [n, 4] (fx, fy, cx, cy) and image sizes [n, 2] (width, height), in the cameras' pixels."""
+    intrinsics = torch.cat([cameras.fx, cameras.fy, cameras.cx, cameras.cy], dim=-1)
+    return cameras.camera_to_worlds, intrinsics, torch.cat([cameras.width, cameras.height], dim=-1)
 
 
 def cameras_outside_box(camera_origins: Float[Tensor, "n 3"], aabb: Float[Tensor, "2 3"]) -> bool:

@@ -30,6 +30,7 @@ from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttrib
 from nerfstudio.models.base_model import Model
 from nerfstudio.utils import colormaps
 
+from poro_nerfstudio.data.scene import pinhole_arrays
 from poro_nerfstudio.engine import host_memory
 from poro_nerfstudio.fields.activation import matched_density_scale
 from poro_nerfstudio.fields.contraction import InfNormContraction
@@ -184,11 +185,8 @@ class PoroNerfactoModel(ViewerPreview, TrainingResolutionRender, UnseenViewPrior
 
         self.setup_unseen_views(training_callback_attributes)  # the prior's poses, when it is on
         if self.config.skip_empty_space and not self.bounded and self.config.mark_invisible_cells:
-            cameras = training_callback_attributes.pipeline.datamanager.train_dataset.cameras
             self.occupancy_grid.mark_invisible_cells(
-                cameras.camera_to_worlds, torch.cat([cameras.fx, cameras.fy, cameras.cx, cameras.cy], dim=-1),
-                torch.cat([cameras.width, cameras.height], dim=-1),
-            )
+                *pinhole_arrays(training_callback_attributes.pipeline.datamanager.train_dataset.cameras))
         return [
             TrainingCallback(
                 where_to_run=[TrainingCallbackLocation.BEFORE_TRAIN_ITERATION],

@@ -2,7 +2,7 @@ r"""A prior for views no training image sees: losses on small patches rendered f
 
 With ``unseen_patches`` > 0, each training step also renders that many ``unseen_patch_size``-square patches from poses
 drawn between neighbouring training cameras (:class:`poro_nerfstudio.sampling.unseen_views.UnseenViewSampler`), with
-gradients, and adds to the loss
+gradients (the march, selection and weights of a training step, without the colour head), and adds to the loss
 
 .. math::
 
@@ -28,18 +28,18 @@ from __future__ import annotations
 
 from typing import Dict, Optional
 
-import torch
 from torch import Tensor
 
-from nerfstudio.cameras.rays import RayBundle
-
+from poro_nerfstudio.data.scene import pinhole_arrays
 from poro_nerfstudio.rendering import compositing, regularizers
+from poro_nerfstudio.rendering.transmittance import weights_from_logits_packed
 from poro_nerfstudio.sampling.unseen_views import UnseenViewSampler
 
 
 class UnseenViewPrior:
     """Mixin for :class:`~poro_nerfstudio.models.poro_nerfacto.PoroNerfactoModel`: the module docstring's losses.
-    The model provides ``settings``, ``config``, ``render_rays``, ``_far_ends``, ``near_plane`` and ``device``."""
+    The model provides ``settings``, ``config``, ``march``, ``select_and_evaluate``, ``_far_ends``, ``delta0``,
+    ``near_plane`` and ``device``."""
 
     unseen_sampler: Optional[UnseenViewSampler] = None
 
@@ -49,24 +49,24 @@ class UnseenViewPrior:
         if self.settings.unseen_patches <= 0:
             return
         cameras = attributes.pipeline.datamanager.train_dataset.cameras
-        intrinsics = torch.cat([cameras.fx, cameras.fy, cameras.cx, cameras.cy], dim=-1)
-        sizes = torch.cat([cameras.width, cameras.height], dim=-1)
-        self.unseen_sampler = UnseenViewSampler(cameras.camera_to_worlds, intrinsics, sizes,
+        self.unseen_sampler = UnseenViewSampler(*pinhole_arrays(cameras),
                                                 extrapolation=self.config.unseen_extrapolation).to(self.device)
 
     def unseen_outputs(self) -> Dict[str, Dict[str, Tensor]]:
-        """Render this step's unseen patches (training only): ``{"unseen_samples": their packed samples and far
-        ends}``, or ``{}`` when off."""
+        """March this step's unseen patches and weight their samples (training only, with grad): ``{"unseen_samples":
+        weights, intervals, ray indices and far ends}``, or ``{}`` when off. The losses read depth alone, so the
+        colour head, the background and the per-ray diagnostics of :meth:`render_rays` are not run."""
         if not self.training or self.unseen_sampler is None:
             return {}
-        size = self.config.unseen_patch_size
-        origins, directions, cams = self.unseen_sampler.draw(self.settings.unseen_patches, size)
-        bundle = RayBundle(origins=origins, directions=directions, pixel_area=torch.ones_like(origins[:, :1]),
-                           camera_indices=cams[:, None])
-        out = self.render_rays(bundle, with_normals=False)
-        samples = dict(out["samples"])
-        samples["t_far"] = self._far_ends(origins, directions)[:, None]
-        return {"unseen_samples": samples}
+        origins, directions, _ = self.unseen_sampler.draw(self.settings.unseen_patches, self.config.unseen_patch_size)
+        samples, logits, _, _ = self.select_and_evaluate(self.march(origins, directions))
+        weights, _ = weights_from_logits_packed(logits, samples.ray_indices, samples.num_rays, deltas=samples.deltas,
+                                                delta0=self.delta0, layout=samples.layout)
+        return {"unseen_samples": {
+            "weights": weights, "t_starts": samples.t_starts, "t_ends": samples.t_ends,
+            "ray_indices": samples.ray_indices, "num_rays": samples.num_rays,
+            "t_far": self._far_ends(origins, directions)[:, None],
+        }}
 
     def unseen_losses(self, samples: Optional[Dict[str, Tensor]]) -> Dict[str, Tensor]:
         """The module docstring's losses of :meth:`unseen_outputs`' patches (an empty dict when there are none)."""

@@ -119,7 +119,7 @@ class UnseenViewSampler:
     def draw(self, num_patches: int, patch_size: int, generator: torch.Generator | None = None
              ) -> Tuple[Float[Tensor, "r 3"], Float[Tensor, "r 3"], Int[Tensor, "r"]]:
         """``num_patches`` patches of ``patch_size`` x ``patch_size`` rays: origins, directions and the index of the
-        training camera ``a`` each was posed from (its appearance code), ``r = num_patches * patch_size**2`` rows
+        training camera ``a`` each was posed from (whose intrinsics it has), ``r = num_patches * patch_size**2`` rows
         in patch-major, then row-major pixel order (:func:`~poro_nerfstudio.rendering.regularizers.depth_smoothness_loss`
         reshapes them so)."""
         dev = self.c2w.device
