@@ -34,6 +34,14 @@ for the study. ``activation_bf16``: the same variants under CPU bfloat16 autocas
 beside it as an anchor (``mle_mse_mult`` 100 and 1000), and MSE for the first 1,000 steps then MLE
 (``mle_start_step``); weight entropy in the quality table (docs/mle_schedule.md).
 
+``grid_interval`` (issue #37), at equal training time on horns: the occupancy grid updated every 16 steps with the
+same decay per training step, against every 4.
+
+``batch`` (issue #37), at equal training time on horns: 4096 rays per step against 2048 at the same learning rate.
+
+``adam_betas`` (issue #37), at equal training time on horns: the field's Adam with instant-ngp's ``beta_2 = 0.99``
+against torch's 0.999.
+
 ``train_size`` (issue #35), at equal training time on dtu_scan65_full (1600x1200 photos): the training images'
 longer side, 800 (the default ``train_max_side``) against 400, scored on full-size test views.
 
@@ -256,6 +264,50 @@ STUDIES: Dict[str, Study] = {
         question="Does a prior on views between the training cameras (RegNeRF's depth smoothness on 8x8 patches, in "
         "nerfacto's bounded ray coordinate, and the distortion loss on the same rays) close the gap from the training "
         "views to the test views of the real captures at a fixed training time?",
+    ),
+    "grid_interval": Study(
+        variants=(
+            # horns' defaults (grid update every 4 steps, decay 0.95), pinned as the unseen-view prior study pinned
+            # them: that study's run is this one's reference
+            ("grid update every 4 steps (the default)", ((M + "unseen_patches", 0),)),
+            # the same decay per training step: 0.95 per update every 4 steps is 0.95^4 = 0.8145 every 16
+            ("every 16 steps, decay 0.8145 per update", ((M + "occ_update_every", 16), (M + "occ_ema_decay", 0.8145))),
+        ),
+        scenes=("horns",),
+        points="300,600",
+        unit="s",
+        rays_per_batch=None,
+        eval_views=8,
+        question="The occupancy grid's update evaluates the field at more points than the training step does on an "
+        "unbounded capture (46 % of a horns step at 600 s, py-spy): does updating it every 16 steps, with the decay "
+        "per training step kept, buy steps without losing quality?",
+    ),
+    "batch": Study(
+        variants=(
+            ("2048 rays per batch (the default on a CPU)", ((M + "unseen_patches", 0),)),  # as grid_interval's
+            ("4096 rays per batch", ((M + "unseen_patches", 0), ("pipeline.datamanager.train_num_rays_per_batch", 4096))),
+        ),
+        scenes=("horns",),
+        points="300,600",
+        unit="s",
+        rays_per_batch=None,
+        eval_views=8,
+        question="A step's grid update and optimiser cost the same whatever its batch: do 4096 rays per step, at the "
+        "same learning rate, train horns faster than 2048 at equal time?",
+    ),
+    "adam_betas": Study(
+        variants=(
+            ("Adam betas 0.9, 0.999 (torch's)", ((M + "unseen_patches", 0),)),  # as grid_interval's reference
+            ("betas 0.9, 0.99 (instant-ngp's)", ((M + "unseen_patches", 0),
+                                                 ("optimizers.fields.optimizer.betas", (0.9, 0.99)))),
+        ),
+        scenes=("horns",),
+        points="300,600",
+        unit="s",
+        rays_per_batch=None,
+        eval_views=8,
+        question="A hash-table row a step does not touch gets a zero gradient: does Adam's second moment forgetting "
+        "10x faster (instant-ngp's beta_2 = 0.99) train faster at equal time?",
     ),
     "train_size": Study(
         variants=(

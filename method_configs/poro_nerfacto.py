@@ -16,6 +16,7 @@ from nerfstudio.plugins.types import MethodSpecification
 from poro_nerfstudio.data.dataparsers import PoroAutoDataParserConfig
 from poro_nerfstudio.data.datamanager import PoroDataManagerConfig
 from poro_nerfstudio.models.poro_nerfacto_config import PoroNerfactoModelConfig
+from poro_nerfstudio.engine.adam_config import AdamBetasOptimizerConfig
 from poro_nerfstudio.engine.trainer import PoroTrainerConfig
 
 MAX_ITERATIONS = 6000
@@ -43,7 +44,7 @@ poro_nerfacto = MethodSpecification(
         ),
         optimizers={
             "fields": {
-                "optimizer": AdamOptimizerConfig(lr=1e-2, eps=1e-15),
+                "optimizer": AdamBetasOptimizerConfig(lr=1e-2, eps=1e-15),
                 "scheduler": ExponentialDecaySchedulerConfig(lr_final=1e-3, max_steps=5000),
             },
             "camera_opt": {
