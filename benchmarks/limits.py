@@ -175,7 +175,8 @@ def install(timer: PartTimer, trainer: Any) -> None:
 
 
 def backward_split(trainer: Any, steps: int, first_step: int) -> Dict[str, float]:
-    """The backward's self CPU time per step by autograd node group, from ``torch.profiler`` over ``steps`` steps."""
+    """The backward's CPU time per step by autograd node group (each node's total, its ops included), from
+    ``torch.profiler`` over ``steps`` steps."""
     from benchmarks.runs import train_iteration
 
     with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:

@@ -131,6 +131,18 @@ ACTIVATION_VARIANTS: Tuple[Tuple[str, Tuple[Tuple[str, Any], ...]], ...] = tuple
 """The activation study's nine variants: three activations (density at nerfacto's initial scale and at the one
 that starts it where porosity starts, ``density_init``) by three learning rates of the field's Adam."""
 
+HORNS_REFERENCE = (M + "unseen_patches", 0)
+"""horns' defaults pinned as the unseen-view prior study pinned them, so that that study's run (the same settings and
+code) is the reference of the horns studies below, reused by the harness instead of trained again."""
+
+
+def _horns_study(variants: Tuple[Tuple[str, Tuple[Tuple[str, Any], ...]], ...], question: str) -> Study:
+    """A study of horns alone at 300 and 600 s on every test image, the method's own batch: the speed studies of
+    issue #37."""
+    return Study(variants=variants, scenes=("horns",), points="300,600", unit="s", rays_per_batch=None, eval_views=8,
+                 question=question)
+
+
 STUDIES: Dict[str, Study] = {
     "skipping": Study(
         variants=(
@@ -265,48 +277,30 @@ STUDIES: Dict[str, Study] = {
         "nerfacto's bounded ray coordinate, and the distortion loss on the same rays) close the gap from the training "
         "views to the test views of the real captures at a fixed training time?",
     ),
-    "grid_interval": Study(
-        variants=(
-            # horns' defaults (grid update every 4 steps, decay 0.95), pinned as the unseen-view prior study pinned
-            # them: that study's run is this one's reference
-            ("grid update every 4 steps (the default)", ((M + "unseen_patches", 0),)),
+    "grid_interval": _horns_study(
+        (
+            ("grid update every 4 steps (the default)", (HORNS_REFERENCE,)),
             # the same decay per training step: 0.95 per update every 4 steps is 0.95^4 = 0.8145 every 16
             ("every 16 steps, decay 0.8145 per update", ((M + "occ_update_every", 16), (M + "occ_ema_decay", 0.8145))),
         ),
-        scenes=("horns",),
-        points="300,600",
-        unit="s",
-        rays_per_batch=None,
-        eval_views=8,
-        question="The occupancy grid's update evaluates the field at more points than the training step does on an "
+        "The occupancy grid's update evaluates the field at more points than the training step does on an "
         "unbounded capture (46 % of a horns step at 600 s, py-spy): does updating it every 16 steps, with the decay "
         "per training step kept, buy steps without losing quality?",
     ),
-    "batch": Study(
-        variants=(
-            ("2048 rays per batch (the default on a CPU)", ((M + "unseen_patches", 0),)),  # as grid_interval's
-            ("4096 rays per batch", ((M + "unseen_patches", 0), ("pipeline.datamanager.train_num_rays_per_batch", 4096))),
+    "batch": _horns_study(
+        (
+            ("2048 rays per batch (the default on a CPU)", (HORNS_REFERENCE,)),
+            ("4096 rays per batch", (HORNS_REFERENCE, ("pipeline.datamanager.train_num_rays_per_batch", 4096))),
         ),
-        scenes=("horns",),
-        points="300,600",
-        unit="s",
-        rays_per_batch=None,
-        eval_views=8,
-        question="A step's grid update and optimiser cost the same whatever its batch: do 4096 rays per step, at the "
+        "A step's grid update and optimiser cost the same whatever its batch: do 4096 rays per step, at the "
         "same learning rate, train horns faster than 2048 at equal time?",
     ),
-    "adam_betas": Study(
-        variants=(
-            ("Adam betas 0.9, 0.999 (torch's)", ((M + "unseen_patches", 0),)),  # as grid_interval's reference
-            ("betas 0.9, 0.99 (instant-ngp's)", ((M + "unseen_patches", 0),
-                                                 ("optimizers.fields.optimizer.betas", (0.9, 0.99)))),
+    "adam_betas": _horns_study(
+        (
+            ("Adam betas 0.9, 0.999 (torch's)", (HORNS_REFERENCE,)),
+            ("betas 0.9, 0.99 (instant-ngp's)", (HORNS_REFERENCE, ("optimizers.fields.optimizer.betas", (0.9, 0.99)))),
         ),
-        scenes=("horns",),
-        points="300,600",
-        unit="s",
-        rays_per_batch=None,
-        eval_views=8,
-        question="A hash-table row a step does not touch gets a zero gradient: does Adam's second moment forgetting "
+        "A hash-table row a step does not touch gets a zero gradient: does Adam's second moment forgetting "
         "10x faster (instant-ngp's beta_2 = 0.99) train faster at equal time?",
     ),
     "train_size": Study(

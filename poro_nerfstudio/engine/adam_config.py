@@ -30,5 +30,4 @@ class AdamBetasOptimizerConfig(AdamOptimizerConfig):
         if not (0.0 <= beta1 < 1.0 and 0.0 <= beta2 < 1.0):
             raise ValueError(f"betas must both be in [0, 1), got {tuple(self.betas)}; torch's defaults are 0.9 0.999, "
                              "instant-ngp's 0.9 0.99 (--optimizers.fields.optimizer.betas 0.9 0.99).")
-        self.betas = (float(beta1), float(beta2))
         return super().setup(params)
